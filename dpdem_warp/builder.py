@@ -1,0 +1,157 @@
+"""Host-side scene assembly: shapes, materials and bodies, finalised into a device Model/State."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from .kernels.geometry import ShapeGeometry
+from .materials import Material, MaterialTable
+from .model import BODY_KINDS, Model, State
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .shapes import ConvexShape
+
+
+class BuildError(ValueError):
+    """Invalid body or scene input; the message names the body and field."""
+
+
+def quat_from_matrix(m: np.ndarray) -> np.ndarray:
+    """Unit quaternion (x, y, z, w) of a proper rotation matrix."""
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(np.asarray(m, dtype=float)).as_quat()
+
+
+def quat_to_matrix(q) -> np.ndarray:
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_quat(np.asarray(q, dtype=float)).as_matrix()
+
+
+def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
+    """Pack host shapes into the device ShapeGeometry struct-of-arrays."""
+    g = ShapeGeometry()
+    vs, fs, es = [0], [0], [0]
+    verts, fn, fd, fvs, fvc, fvi, ev, ef, cen, half = [], [], [], [], [], [], [], [], [], []
+    for s in shapes:
+        verts.append(s.vertices)
+        fn.append(s.face_normals)
+        fd.append(s.face_offsets)
+        for face in s.faces:
+            fvs.append(sum(len(x) for x in fvi))
+            fvc.append(len(face))
+            fvi.append(np.asarray(face, dtype=np.int32))
+        ev.append(s.edges)
+        ef.append(s.edge_faces)
+        lo, hi = s.vertices.min(axis=0), s.vertices.max(axis=0)
+        cen.append(0.5 * (lo + hi))
+        half.append(0.5 * (hi - lo))
+        vs.append(vs[-1] + len(s.vertices))
+        fs.append(fs[-1] + len(s.faces))
+        es.append(es[-1] + len(s.edges))
+
+    def arr(a, dtype):
+        return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+    g.radius = arr([s.radius for s in shapes], wp.float64)
+    g.bound = arr([s.bounding_radius for s in shapes], wp.float64)
+    g.vert_start, g.vert_count = arr(vs[:-1], wp.int32), arr(np.diff(vs), wp.int32)
+    g.face_start, g.face_count = arr(fs[:-1], wp.int32), arr(np.diff(fs), wp.int32)
+    g.edge_start, g.edge_count = arr(es[:-1], wp.int32), arr(np.diff(es), wp.int32)
+    g.vert = arr(np.concatenate(verts), wp.vec3d)
+    g.face_normal = arr(np.concatenate(fn), wp.vec3d)
+    g.face_offset = arr(np.concatenate(fd), wp.float64)
+    g.face_vstart = arr(fvs, wp.int32)
+    g.face_vcount = arr(fvc, wp.int32)
+    g.face_vidx = arr(np.concatenate(fvi), wp.int32)
+    g.edge_v = arr(np.concatenate(ev).astype(np.int32), wp.vec2i)
+    g.edge_f = arr(np.concatenate(ef).astype(np.int32), wp.vec2i)
+    g.aabb_center = arr(cen, wp.vec3d)
+    g.aabb_half = arr(half, wp.vec3d)
+    return g
+
+
+class ModelBuilder:
+    """Collects shapes, materials and bodies; ``finalize(device)`` returns (Model, State)."""
+
+    def __init__(self, gravity=(0.0, 0.0, -9.81)):
+        self.gravity = tuple(float(g) for g in gravity)
+        self.materials = MaterialTable()
+        self.shapes: list[ConvexShape] = []
+        self._shape_ids: dict[int, int] = {}
+        self.bodies: list[dict] = []
+
+    def add_material(self, material: Material) -> int:
+        return self.materials.add(material)
+
+    def add_shape(self, shape: ConvexShape) -> int:
+        key = id(shape)
+        if key not in self._shape_ids:
+            self._shape_ids[key] = len(self.shapes)
+            self.shapes.append(shape)
+        return self._shape_ids[key]
+
+    def add_body(self, shape: ConvexShape, material: int = 0, position=(0.0, 0.0, 0.0), orientation=(0.0, 0.0, 0.0, 1.0),
+                 velocity=(0.0, 0.0, 0.0), angular_velocity=(0.0, 0.0, 0.0), kind: str = "dynamic",
+                 name: str | None = None) -> int:
+        """Place the shape's input frame at ``position`` with ``orientation`` (x, y, z, w; input ->
+        world); the body's COM and principal frame follow from the shape. Velocities are of the
+        COM, world frame [m/s, rad/s]. Returns the body index."""
+        idx = len(self.bodies)
+        name = name or f"body_{idx}"
+        if kind not in BODY_KINDS:
+            raise BuildError(f"body '{name}': kind='{kind}' must be one of {sorted(BODY_KINDS)}")
+        if not 0 <= material < len(self.materials.materials):
+            raise BuildError(f"body '{name}': material={material} must be in [0, {len(self.materials.materials) - 1}]")
+        for field, val in (("position", position), ("orientation", orientation), ("velocity", velocity),
+                           ("angular_velocity", angular_velocity)):
+            if not np.all(np.isfinite(np.asarray(val, dtype=float))):
+                raise BuildError(f"body '{name}': {field}={val} must be finite")
+        qn = np.linalg.norm(orientation)
+        if not math.isclose(qn, 1.0, rel_tol=1e-6):
+            raise BuildError(f"body '{name}': orientation {orientation} must be a unit quaternion (x, y, z, w)")
+        mass = self.materials.materials[material].density * shape.volume
+        if not (mass > 0 and math.isfinite(mass)):
+            raise BuildError(f"body '{name}': mass={mass} kg must be > 0 (density × volume of shape '{shape.name}')")
+        r_in = quat_to_matrix(orientation)
+        x = np.asarray(position, dtype=float) + r_in @ shape.com
+        q = quat_from_matrix(r_in @ shape.rotation)
+        self.bodies.append(dict(shape=self.add_shape(shape), material=material, x=x, q=q,
+                                v=np.asarray(velocity, float), w=np.asarray(angular_velocity, float),
+                                kind=BODY_KINDS[kind], name=name, mass=mass))
+        return idx
+
+    def finalize(self, device: str = "cpu") -> tuple[Model, State]:
+        if not self.bodies:
+            raise BuildError("scene has no bodies")
+        if not self.materials.materials:
+            raise BuildError("scene has no materials")
+        b = self.bodies
+        shape = np.array([x["shape"] for x in b], dtype=np.int32)
+        kind = np.array([x["kind"] for x in b], dtype=np.int32)
+        mass = np.array([x["mass"] for x in b])
+        dens = np.array([self.materials.materials[x["material"]].density for x in b])
+        inertia = np.array([self.shapes[s].inertia_unit for s in shape]) * dens[:, None]
+        inv_mass = np.where(kind == 0, 1.0 / mass, 0.0)
+
+        def arr(a, dtype):
+            return wp.array(np.ascontiguousarray(a), dtype=dtype, device=device)
+
+        model = Model(
+            device=device, geometry=pack_shapes(self.shapes, device), shapes=list(self.shapes),
+            body_shape=arr(shape, wp.int32), body_material=arr([x["material"] for x in b], wp.int32),
+            body_flags=arr(kind, wp.int32), mass=mass, inv_mass=arr(inv_mass, wp.float64),
+            inertia=arr(inertia, wp.vec3d), inertia_host=inertia, body_names=[x["name"] for x in b],
+            body_kind=kind, body_shape_host=shape, materials=self.materials, gravity=self.gravity,
+            bounds=np.array([self.shapes[s].bounding_radius for s in shape]),
+        )
+        state = State(
+            x=arr([x["x"] for x in b], wp.vec3d), q=arr([x["q"] for x in b], wp.quatd),
+            v=arr([x["v"] for x in b], wp.vec3d), w=arr([x["w"] for x in b], wp.vec3d),
+            f=wp.zeros(len(b), dtype=wp.vec3d, device=device), t=wp.zeros(len(b), dtype=wp.vec3d, device=device),
+        )
+        return model, state

@@ -1,0 +1,147 @@
+"""Contact phase on the host side: broad-phase buffers, the tangential-history double buffer and
+the launches of one contact step. No allocation and no host read happen per step, so the step
+can be captured in a CUDA graph; overflow and errors are flags checked by the Simulator."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import warp as wp
+
+from .kernels import broad_phase as bp
+from .kernels.contact import N_ERR, Diagnostics, History, PairList, contact_forces
+
+
+class CollisionPipeline:
+    """Broad phase + narrow phase + contact forces of one Model.
+
+    skin: margin added to bounding spheres when listing pairs [m]; rebuild_interval: steps between
+    list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
+    per body; history_per_body: tangential-history pool entries per body (pool = N × this).
+    large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
+    """
+
+    def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 24,
+                 history_per_body: int = 16, large_factor: float = 4.0):
+        self.model = model
+        dev = model.device
+        n = model.n_bodies
+        self.skin = float(skin)
+        self.interval = int(rebuild_interval)
+        self.M = int(max_pairs_per_body)
+        bounds = model.bounds
+        median = float(np.median(bounds))
+        large = bounds > large_factor * median
+        self.large_ids_host = np.flatnonzero(large).astype(np.int32)
+        self.large_ids = wp.array(self.large_ids_host, dtype=wp.int32, device=dev)
+        self.large_bound = wp.array(np.where(large, bounds, 0.0), dtype=wp.float64, device=dev)
+        small = ~large
+        self.small_bound_max = float(bounds[small].max()) if small.any() else float(bounds.max())
+        self.cell = 2.0 * self.small_bound_max + self.skin
+        x = state.x.numpy()
+        xs = x[small] if small.any() else x
+        ext = xs.max(axis=0) - xs.min(axis=0)
+        dims = np.maximum(1, np.ceil(ext / self.cell).astype(int) + 2)
+        budget = max(64, 8 * n)  # cells: keep aliasing low without a huge table
+        while np.prod(dims) > budget:
+            dims = np.maximum(1, (dims * 0.8).astype(int))
+        self.grid = wp.HashGrid(int(dims[0]), int(dims[1]), int(dims[2]), device=dev, dtype=wp.float64)
+        self.grid.reserve(n)
+        self.grid_dims = tuple(int(d) for d in dims)
+
+        def pairlist():
+            p = PairList()
+            p.max_per_body = self.M
+            p.count = wp.zeros(n, dtype=wp.int32, device=dev)
+            p.other = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+            p.bond = wp.full(n * self.M, -1, dtype=wp.int32, device=dev)
+            return p
+
+        self.pairs, self.pairs_new = pairlist(), pairlist()
+        cap = max(64, int(history_per_body) * n)
+
+        def history():
+            h = History()
+            h.start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+            h.count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+            h.key = wp.zeros(cap, dtype=wp.int32, device=dev)
+            h.slip = wp.zeros(cap, dtype=wp.vec3d, device=dev)
+            h.used = wp.zeros(1, dtype=wp.int32, device=dev)
+            return h
+
+        self.hist = [history(), history()]
+        self.parity = 0
+        self.tmp_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+        self.tmp_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+        self.x_ref = wp.zeros_like(state.x)
+        self.q_ref = wp.zeros_like(state.q)
+        self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
+        self.diag = Diagnostics()
+        self.diag.on = 0
+        self.diag.count = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.diag.depth = wp.zeros(1, dtype=wp.float64, device=dev)
+        self.diag.normal = wp.zeros(1, dtype=wp.vec3d, device=dev)
+        self.adjacency = model.extras.get("bond_adjacency") or self._empty_adjacency(n)
+        self.bond_intact = model.extras.get("bond_intact") or wp.zeros(1, dtype=wp.int32, device=dev)
+        self.n_rebuilds = 0
+
+    def _empty_adjacency(self, n):
+        a = bp.BondAdjacency()
+        dev = self.model.device
+        a.start = wp.zeros(n, dtype=wp.int32, device=dev)
+        a.count = wp.zeros(n, dtype=wp.int32, device=dev)
+        a.other = wp.zeros(1, dtype=wp.int32, device=dev)
+        a.bond = wp.zeros(1, dtype=wp.int32, device=dev)
+        return a
+
+    def enable_diagnostics(self) -> None:
+        """Per-slot narrow-phase output (count, deepest overlap, its normal) after each step."""
+        n = self.model.n_bodies * self.M
+        dev = self.model.device
+        self.diag.on = 1
+        self.diag.count = wp.zeros(n, dtype=wp.int32, device=dev)
+        self.diag.depth = wp.zeros(n, dtype=wp.float64, device=dev)
+        self.diag.normal = wp.zeros(n, dtype=wp.vec3d, device=dev)
+
+    def rebuild(self, state, bodies) -> None:
+        """Rebuild the pair list now (launches only; capturable)."""
+        dev = self.model.device
+        self.grid.build(state.x, self.cell)
+        n = self.model.n_bodies
+        wp.launch(bp.build_pairs, n, [self.grid.id, self.model.geometry, bodies, self.large_ids, self.large_bound,
+                                      self.small_bound_max, self.skin, self.adjacency, self.pairs_new, self.errors],
+                  device=dev)
+        h = self.hist[self.parity]
+        wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h.start, h.count, self.tmp_start,
+                                                 self.tmp_count], device=dev)
+        wp.copy(h.start, self.tmp_start)
+        wp.copy(h.count, self.tmp_count)
+        for name in ("count", "other", "bond"):
+            wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
+        wp.copy(self.x_ref, state.x)
+        wp.copy(self.q_ref, state.q)
+        self.steps_since.zero_()
+
+    def update_pairs(self, state, bodies) -> None:
+        """Rebuild if the interval elapsed or a body moved more than skin/2 (device-side decision)."""
+        dev = self.model.device
+        wp.launch(bp.rebuild_due, 1, [self.steps_since, self.interval, self.cond], device=dev)
+        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, self.x_ref, state.q, self.q_ref, self.large_bound,
+                                                          0.5 * self.skin, self.cond], device=dev)
+        wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
+
+    def contact(self, bodies, law) -> None:
+        """Add this step's contact forces to the bodies; swaps the history buffers."""
+        h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
+        h_out.used.zero_()
+        wp.launch(contact_forces, self.model.n_bodies * self.M,
+                  [self.model.geometry, bodies, law, self.pairs, self.bond_intact, h_in, h_out, self.errors,
+                   self.diag], device=self.model.device)
+        self.parity = 1 - self.parity
+
+    def memory_bytes(self) -> int:
+        n, M = self.model.n_bodies, self.M
+        cap = self.hist[0].key.shape[0]
+        return int(2 * (n * M * 9 + n * 4) + 2 * (n * M * 8 + cap * 28) + n * 56)

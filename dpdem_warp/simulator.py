@@ -1,0 +1,133 @@
+"""The solver loop: a step assembled from the phases a scene switches on, run in blocks that are
+captured in CUDA graphs on a GPU, with overflow and NaN checks once per block."""
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import numpy as np
+import warp as wp
+
+from .collision import CollisionPipeline
+from .kernels import contact as kc
+from .kernels.integration import advance_step, integrate_bodies
+from .timestep import choose_time_step, contact_time_step
+
+
+class SimulationError(RuntimeError):
+    """A run that cannot go on (NaN, buffer overflow); the message says where and what to change."""
+
+
+class Simulator:
+    """Advance a Model/State in time.
+
+    dt: time step [s] (None: dt_factor × the stable limit); reference_speed: the largest impact
+    speed the scene expects [m/s] (sets the contact stiffness used for the stable step);
+    calibration_speed: speed at which the requested restitution is exact [m/s] (default the
+    reference speed); skin [m] (default 0.2 × the largest small-body bounding radius).
+    Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
+    ``time_step_limit(sim)``, launched after contacts each step.
+    """
+
+    def __init__(self, model, state, dt: float | None = None, dt_factor: float = 0.1,
+                 reference_speed: float | None = None, calibration_speed: float | None = None,
+                 skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 24,
+                 history_per_body: int = 16, cone_tol: float = 0.02, support_tol: float = 1e-3,
+                 phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
+        self.model, self.state = model, state
+        self.device = model.device
+        self.phases = list(phases or [])
+        v0 = max(float(np.abs(state.v.numpy()).max(initial=0.0)), 0.0)
+        if reference_speed is None:
+            x = state.x.numpy()
+            height = float(x[:, 2].max() - x[:, 2].min()) if len(x) > 1 else 0.0
+            reference_speed = max(1.0, v0, math.sqrt(2 * abs(model.gravity[2]) * height))
+        self.reference_speed = float(reference_speed)
+        self.calibration_speed = float(calibration_speed or self.reference_speed)
+        limits = [contact_time_step(model, self.reference_speed)]
+        limits += [p.time_step_limit(self) for p in self.phases if hasattr(p, "time_step_limit")]
+        self.dt_stable = float(min(limits))
+        self.dt = choose_time_step(self.dt_stable, dt, dt_factor)
+        small = model.bounds[model.bounds <= 4.0 * np.median(model.bounds)]
+        self.skin = float(skin if skin is not None else 0.2 * small.max())
+        self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
+                                           history_per_body)
+        self.law = model.contact_law(self.dt, self.calibration_speed, cone_tol, support_tol)
+        self.bodies = model.body_arrays(state)
+        self.gravity = wp.vec3d(*model.gravity)
+        self.step_counter = wp.zeros(1, dtype=wp.int32, device=self.device)
+        self.steps_done = 0
+        self.use_graph = wp.get_device(self.device).is_cuda if use_graph is None else use_graph
+        self.block_steps = max(2, 2 * (int(block_steps) // 2))  # even: the history buffers swap each step
+        self._graph = None
+        self.collision.rebuild(state, self.bodies)
+        self.check()
+
+    @property
+    def time(self) -> float:
+        return self.steps_done * self.dt
+
+    def _launch_step(self) -> None:
+        s = self.state
+        s.f.zero_()
+        s.t.zero_()
+        self.collision.update_pairs(s, self.bodies)
+        self.collision.contact(self.bodies, self.law)
+        for p in self.phases:
+            p.apply(self)
+        wp.launch(integrate_bodies, self.model.n_bodies,
+                  [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors],
+                  device=self.device)
+        wp.launch(advance_step, 1, [self.step_counter], device=self.device)
+
+    def step(self) -> None:
+        """One step, launched directly (no graph); call check() to surface errors."""
+        self._launch_step()
+        self.steps_done += 1
+
+    def _run_block(self) -> None:
+        if self.use_graph:
+            if self._graph is None:
+                with wp.ScopedCapture(device=self.device) as cap:
+                    for _ in range(self.block_steps):
+                        self._launch_step()
+                self._graph = cap.graph
+            wp.capture_launch(self._graph)
+        else:
+            for _ in range(self.block_steps):
+                self._launch_step()
+        self.steps_done += self.block_steps
+
+    def run(self, n_steps: int, callback: Callable | None = None, every: int | None = None) -> None:
+        """Advance n_steps (rounded up to whole blocks when a graph is used), checking for errors
+        after every block and calling callback(sim) every `every` steps (rounded to blocks)."""
+        every = every or n_steps
+        next_cb = self.steps_done + every
+        end = self.steps_done + n_steps
+        while self.steps_done < end:
+            if self.use_graph or end - self.steps_done >= self.block_steps:
+                self._run_block()
+            else:
+                self.step()
+            self.check()
+            if callback is not None and self.steps_done >= next_cb:
+                callback(self)
+                next_cb += every
+
+    def check(self) -> None:
+        """Raise SimulationError on a NaN or a buffer overflow flagged by the device."""
+        e = self.collision.errors.numpy()
+        if e[kc.ERR_NAN_BODY]:
+            i = int(e[kc.ERR_NAN_BODY]) - 1
+            raise SimulationError(f"non-finite position or velocity of body {i} ('{self.model.body_names[i]}') "
+                                  f"at step {int(e[kc.ERR_NAN_STEP]) + 1}; reduce dt (now {self.dt:.3g} s, "
+                                  f"stable limit {self.dt_stable:.3g} s) or check the input")
+        if e[kc.ERR_PAIR_OVERFLOW]:
+            raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
+                                  f"more than max_pairs_per_body={self.collision.M}; raise it")
+        if e[kc.ERR_SUB_OVERFLOW]:
+            raise SimulationError(f"a pair carried more than {kc.MAX_SUB} sub-contacts in one step "
+                                  "(kernels/contact.py MAX_SUB)")
+        if e[kc.ERR_POOL_OVERFLOW]:
+            raise SimulationError("tangential-history pool overflow: raise history_per_body "
+                                  f"(now {self.collision.hist[0].key.shape[0] // max(1, self.model.n_bodies)})")

@@ -1,0 +1,140 @@
+"""Broad phase (SPEC §3): potential-pair list from Warp's HashGrid with a skin, rebuilt at an
+interval or sooner when any body has moved more than half the skin.
+
+Small bodies are hashed; the few bodies much larger than the typical element (structures, ships)
+are kept out of the grid (they would blow up the cell size) and tested against every small body
+with an oriented box in their own frame. Body i's pairs sit in slots i*M .. i*M+count[i]-1.
+"""
+import warp as wp
+
+from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, PairList
+from .geometry import F0, ShapeGeometry
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.struct
+class BondAdjacency:
+    """Bonds touching each body, CSR: entries start[i] .. start[i]+count[i]-1."""
+
+    start: wp.array(dtype=wp.int32)
+    count: wp.array(dtype=wp.int32)
+    other: wp.array(dtype=wp.int32)  # the bonded partner
+    bond: wp.array(dtype=wp.int32)  # the bond's index
+
+
+@wp.kernel
+def rebuild_due(steps_since: wp.array(dtype=wp.int32), interval: int, cond: wp.array(dtype=wp.int32)):
+    """Single thread: ask for a rebuild when the interval has elapsed."""
+    steps_since[0] = steps_since[0] + 1
+    cond[0] = 0
+    if steps_since[0] >= interval:
+        cond[0] = 1
+
+
+@wp.kernel
+def moved_too_far(x: wp.array(dtype=wp.vec3d), x_ref: wp.array(dtype=wp.vec3d),
+                  q: wp.array(dtype=wp.quatd), q_ref: wp.array(dtype=wp.quatd),
+                  large_bound: wp.array(dtype=wp.float64), half_skin: wp.float64,
+                  cond: wp.array(dtype=wp.int32)):
+    """Ask for a rebuild if body i moved more than half the skin since the last one. Small bodies
+    are tested by bounding sphere (rotation-free); large ones (large_bound > 0) add bound × angle."""
+    i = wp.tid()
+    d = wp.length(x[i] - x_ref[i])
+    rb = large_bound[i]
+    if rb > F0:
+        dq = q[i] * wp.quat_inverse(q_ref[i])
+        d = d + rb * wp.float64(2.0) * wp.acos(wp.min(wp.abs(dq[3]), wp.float64(1.0)))
+    if d > half_skin:
+        cond[0] = 1
+
+
+@wp.func
+def bond_between(adj: BondAdjacency, i: int, j: int) -> int:
+    for k in range(adj.count[i]):
+        if adj.other[adj.start[i] + k] == j:
+            return adj.bond[adj.start[i] + k]
+    return -1
+
+
+@wp.func
+def append_pair(pairs: PairList, adj: BondAdjacency, i: int, j: int, n: int) -> int:
+    if n < pairs.max_per_body:
+        s = i * pairs.max_per_body + n
+        pairs.other[s] = j
+        pairs.bond[s] = bond_between(adj, i, j)
+    return n + 1
+
+
+@wp.kernel
+def build_pairs(
+    grid: wp.uint64,
+    geom: ShapeGeometry,
+    bodies: Bodies,
+    large_ids: wp.array(dtype=wp.int32),
+    large_bound: wp.array(dtype=wp.float64),
+    small_bound_max: wp.float64,
+    skin: wp.float64,
+    adj: BondAdjacency,
+    pairs: PairList,
+    errors: wp.array(dtype=wp.int32),
+):
+    """Thread per body: list its potential partners (j > i among small bodies; every large body)."""
+    i = wp.tid()
+    xi = bodies.x[i]
+    si = bodies.shape[i]
+    ri = geom.bound[si]
+    dyn_i = bodies.flags[i] == FLAG_DYNAMIC
+    n = int(0)
+    if large_bound[i] > F0:
+        for k in range(large_ids.shape[0]):
+            j = large_ids[k]
+            if j > i and (dyn_i or bodies.flags[j] == FLAG_DYNAMIC):
+                if wp.length(bodies.x[j] - xi) < ri + geom.bound[bodies.shape[j]] + skin:
+                    n = append_pair(pairs, adj, i, j, n)
+    else:
+        query = wp.hash_grid_query(grid, xi, ri + small_bound_max + skin)
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j > i and large_bound[j] <= F0 and (dyn_i or bodies.flags[j] == FLAG_DYNAMIC):
+                if wp.length(bodies.x[j] - xi) < ri + geom.bound[bodies.shape[j]] + skin:
+                    n = append_pair(pairs, adj, i, j, n)
+        for k in range(large_ids.shape[0]):
+            j = large_ids[k]
+            if dyn_i or bodies.flags[j] == FLAG_DYNAMIC:
+                sj = bodies.shape[j]
+                p = wp.quat_rotate_inv(bodies.q[j], xi - bodies.x[j]) - geom.aabb_center[sj]
+                h = geom.aabb_half[sj]
+                d = wp.vec3d(wp.max(wp.abs(p[0]) - h[0], F0), wp.max(wp.abs(p[1]) - h[1], F0),
+                             wp.max(wp.abs(p[2]) - h[2], F0))
+                if wp.length(d) < ri + geom.radius[sj] + skin:
+                    n = append_pair(pairs, adj, i, j, n)
+    if n > pairs.max_per_body:
+        wp.atomic_max(errors, ERR_PAIR_OVERFLOW, n)
+        n = pairs.max_per_body
+    pairs.count[i] = n
+
+
+@wp.kernel
+def carry_history(
+    old_pairs: PairList,
+    new_pairs: PairList,
+    old_start: wp.array(dtype=wp.int32),
+    old_count: wp.array(dtype=wp.int32),
+    new_start: wp.array(dtype=wp.int32),
+    new_count: wp.array(dtype=wp.int32),
+):
+    """Thread per new slot: point the pair at its tangential history under the old list, if any,
+    so that history survives rebuilds (the pool entries themselves stay where they are)."""
+    s = wp.tid()
+    M = new_pairs.max_per_body
+    i = s / M
+    new_count[s] = 0
+    if s - i * M >= new_pairs.count[i]:
+        return
+    j = new_pairs.other[s]
+    for k in range(old_pairs.count[i]):
+        o = i * M + k
+        if old_pairs.other[o] == j:
+            new_start[s] = old_start[o]
+            new_count[s] = old_count[o]

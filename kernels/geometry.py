@@ -1,0 +1,96 @@
+"""Shape data layout on the device and small geometric `@wp.func`s (float64, body frames).
+
+Shapes are packed struct-of-arrays: shape s owns vertices ``vert[vert_start[s] : +vert_count[s]]``,
+faces ``face_*[face_start[s] : +face_count[s]]`` and edges ``edge_*[edge_start[s] : +edge_count[s]]``.
+Face and edge arrays hold *local* vertex/face indices of their shape. Everything is in the body
+frame of the shape (origin at the centre of mass, principal axes).
+"""
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+F0 = wp.constant(wp.float64(0.0))
+F1 = wp.constant(wp.float64(1.0))
+HALF = wp.constant(wp.float64(0.5))
+
+
+@wp.struct
+class ShapeGeometry:
+    """Packed convex base polyhedra P of all shapes (body frame) [m]."""
+
+    radius: wp.array(dtype=wp.float64)  # dilation radius r per shape [m]
+    bound: wp.array(dtype=wp.float64)  # bounding radius of the dilated solid about the COM [m]
+    vert_start: wp.array(dtype=wp.int32)
+    vert_count: wp.array(dtype=wp.int32)
+    face_start: wp.array(dtype=wp.int32)
+    face_count: wp.array(dtype=wp.int32)
+    edge_start: wp.array(dtype=wp.int32)
+    edge_count: wp.array(dtype=wp.int32)
+    vert: wp.array(dtype=wp.vec3d)  # vertex positions [m]
+    face_normal: wp.array(dtype=wp.vec3d)  # outward unit normal
+    face_offset: wp.array(dtype=wp.float64)  # n·x = d on the face plane [m]
+    face_vstart: wp.array(dtype=wp.int32)  # into face_vidx
+    face_vcount: wp.array(dtype=wp.int32)
+    face_vidx: wp.array(dtype=wp.int32)  # local vertex indices, counter-clockwise seen from outside
+    edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
+    edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
+    aabb_center: wp.array(dtype=wp.vec3d)  # body-frame box around P (for large bodies) [m]
+    aabb_half: wp.array(dtype=wp.vec3d)
+
+
+@wp.func
+def point_in_face(g: ShapeGeometry, shape: int, face: int, p: wp.vec3d, tol: wp.float64) -> bool:
+    """True if p, projected along the face normal, lies in the closed face polygon (tol in m)."""
+    fi = g.face_start[shape] + face
+    n = g.face_normal[fi]
+    vs = g.face_vstart[fi]
+    m = g.face_vcount[fi]
+    v0 = g.vert_start[shape]
+    inside = bool(True)
+    for k in range(m):
+        a = g.vert[v0 + g.face_vidx[vs + k]]
+        b = g.vert[v0 + g.face_vidx[vs + (k + 1) % m]]
+        e = b - a
+        inward = wp.cross(n, e)
+        if wp.dot(p - a, inward) < -tol * wp.length(e):
+            inside = False
+    return inside
+
+
+@wp.func
+def closest_on_segment(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d) -> wp.float64:
+    """Parameter t in [0, 1] of the point of segment ab closest to p."""
+    e = b - a
+    ee = wp.dot(e, e)
+    t = F0
+    if ee > F0:
+        t = wp.clamp(wp.dot(p - a, e) / ee, F0, F1)
+    return t
+
+
+@wp.func
+def is_support_vertex(g: ShapeGeometry, shape: int, v: int, n: wp.vec3d, tol: wp.float64) -> bool:
+    """True if local vertex v maximises n·x over the shape's vertices within tol [m]."""
+    v0 = g.vert_start[shape]
+    pv = wp.dot(n, g.vert[v0 + v])
+    ok = bool(True)
+    for k in range(g.vert_count[shape]):
+        if wp.dot(n, g.vert[v0 + k]) > pv + tol:
+            ok = False
+    return ok
+
+
+@wp.func
+def in_edge_cone(n0: wp.vec3d, n1: wp.vec3d, n: wp.vec3d, tol: wp.float64) -> bool:
+    """True if unit direction n (perpendicular to the edge) lies in the cone spanned by the
+    outward normals n0, n1 of the edge's two faces, with an angular tolerance tol [rad]."""
+    t = wp.cross(n0, n1)
+    tl = wp.length(t)
+    ok = wp.dot(n, n0 + n1) > F0
+    if tl > wp.float64(1e-12):
+        t = t / tl
+        if wp.dot(wp.cross(n0, n), t) < -tol:
+            ok = False
+        if wp.dot(wp.cross(n, n1), t) < -tol:
+            ok = False
+    return ok

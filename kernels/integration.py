@@ -1,0 +1,75 @@
+"""Explicit time integration of rigid bodies (SPEC §5).
+
+Translation: symplectic Euler. Rotation: torque kick of the body-frame angular momentum, then the
+torque-free motion by the symmetric splitting of Dullweber, Leimkuhler & McLachlan (1997):
+exact rotations about the body axes x(h/2) y(h/2) z(h) y(h/2) x(h/2). The splitting is explicit,
+keeps |L| to rounding and the energy error bounded (no drift), gyroscopic term included.
+"""
+import warp as wp
+
+from .contact import ERR_NAN_BODY, ERR_NAN_STEP, FLAG_FIXED, FLAG_KINEMATIC, Bodies
+from .geometry import F0, HALF
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def rotate_about_body_axis(q: wp.quatd, L: wp.vec3d, inertia: wp.vec3d, axis: int, h: wp.float64):
+    """Exact flow of H_axis = L_axis² / (2 I_axis) over h: returns (q, L_body)."""
+    e = wp.vec3d(F0, F0, F0)
+    e[axis] = wp.float64(1.0)
+    dq = wp.quat_from_axis_angle(e, h * L[axis] / inertia[axis])
+    return q * dq, wp.quat_rotate_inv(dq, L)
+
+
+@wp.kernel
+def integrate_bodies(
+    bodies: Bodies,
+    inertia: wp.array(dtype=wp.vec3d),
+    gravity: wp.vec3d,
+    dt: wp.float64,
+    step: wp.array(dtype=wp.int32),
+    errors: wp.array(dtype=wp.int32),
+):
+    """Advance one step; body forces/torques must hold this step's totals (world frame)."""
+    i = wp.tid()
+    flag = bodies.flags[i]
+    if flag == FLAG_FIXED:
+        return
+    x = bodies.x[i]
+    q = bodies.q[i]
+    v = bodies.v[i]
+    w = bodies.w[i]
+    if flag == FLAG_KINEMATIC:
+        x = x + v * dt
+        wl = wp.length(w)
+        if wl > F0:
+            q = wp.normalize(wp.quat_from_axis_angle(w / wl, wl * dt) * q)
+    else:
+        v = v + (bodies.f[i] * bodies.inv_mass[i] + gravity) * dt
+        x = x + v * dt
+        I = inertia[i]
+        wb = wp.quat_rotate_inv(q, w)
+        L = wp.cw_mul(I, wb) + wp.quat_rotate_inv(q, bodies.t[i]) * dt
+        h = HALF * dt
+        q, L = rotate_about_body_axis(q, L, I, 0, h)
+        q, L = rotate_about_body_axis(q, L, I, 1, h)
+        q, L = rotate_about_body_axis(q, L, I, 2, dt)
+        q, L = rotate_about_body_axis(q, L, I, 1, h)
+        q, L = rotate_about_body_axis(q, L, I, 0, h)
+        q = wp.normalize(q)
+        w = wp.quat_rotate(q, wp.cw_div(L, I))
+    s = x[0] + x[1] + x[2] + v[0] + v[1] + v[2] + w[0] + w[1] + w[2]
+    if not wp.isfinite(s):
+        errors[ERR_NAN_BODY] = i + 1
+        errors[ERR_NAN_STEP] = step[0]
+    bodies.x[i] = x
+    bodies.q[i] = q
+    bodies.v[i] = v
+    bodies.w[i] = w
+
+
+@wp.kernel
+def advance_step(step: wp.array(dtype=wp.int32)):
+    """Single thread: the device-side step counter (names the step in error reports)."""
+    step[0] = step[0] + 1

@@ -1,0 +1,146 @@
+"""Narrow phase between two dilated convex polyhedra: separating-axis filter and closest features.
+
+Sub-contact scheme (SPEC §3, spheropolyhedra style), all in the frame of one body:
+- vertex of A against the whole base polyhedron P_B: its closest feature (face, edge or vertex of
+  P_B) gives one sub-contact; inside P_B (deep overlap) the least-penetrated face is taken, so the
+  force stays finite and points out of B;
+- edge of A against edge of B where the closest points are strictly interior to both edges, the
+  edges are not parallel, and the common normal lies in both edges' normal cones.
+A flat face resting on a face thus carries one sub-contact per vertex in range (a manifold).
+"""
+import warp as wp
+
+from .geometry import F0, F1, ShapeGeometry, closest_on_segment, point_in_face
+
+wp.set_module_options({"enable_backward": False})
+
+KIND_FACE = wp.constant(0)
+KIND_EDGE = wp.constant(1)
+KIND_VERTEX = wp.constant(2)
+
+
+@wp.struct
+class VertexHit:
+    """Closest feature of a base polyhedron to a point p (frame of that polyhedron)."""
+
+    sep: wp.float64  # signed distance from P to p [m], negative inside P
+    normal: wp.vec3d  # unit vector from P toward p
+    point: wp.vec3d  # closest point on the surface of P [m]
+    kind: int  # KIND_FACE | KIND_EDGE | KIND_VERTEX
+
+
+@wp.func
+def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64) -> VertexHit:
+    """Closest feature of shape's base polyhedron to point p (shape's body frame)."""
+    hit = VertexHit()
+    f0 = g.face_start[shape]
+    nf = g.face_count[shape]
+    best_s = wp.float64(-1.0e300)
+    best_f = int(0)
+    found_face = int(-1)
+    face_s = wp.float64(1.0e300)
+    for f in range(nf):
+        s = wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f]
+        if s > best_s:
+            best_s = s
+            best_f = f
+        if s >= F0 and s < face_s:
+            if point_in_face(g, shape, f, p, tol):
+                face_s = s
+                found_face = f
+    if best_s <= F0:
+        # inside P: push out through the least-penetrated face
+        n = g.face_normal[f0 + best_f]
+        hit.sep = best_s
+        hit.normal = n
+        hit.point = p - best_s * n
+        hit.kind = KIND_FACE
+        return hit
+    if found_face >= 0:
+        n = g.face_normal[f0 + found_face]
+        hit.sep = face_s
+        hit.normal = n
+        hit.point = p - face_s * n
+        hit.kind = KIND_FACE
+        return hit
+    # outside every face prism: the closest point is on an edge or at a vertex
+    e0 = g.edge_start[shape]
+    v0 = g.vert_start[shape]
+    best_d = wp.float64(1.0e300)
+    best_q = p
+    best_t = F0
+    for e in range(g.edge_count[shape]):
+        ev = g.edge_v[e0 + e]
+        a = g.vert[v0 + ev[0]]
+        b = g.vert[v0 + ev[1]]
+        t = closest_on_segment(p, a, b)
+        q = a + t * (b - a)
+        d = wp.length(p - q)
+        if d < best_d:
+            best_d = d
+            best_q = q
+            best_t = t
+    hit.sep = best_d
+    hit.normal = (p - best_q) / wp.max(best_d, wp.float64(1.0e-300))
+    hit.point = best_q
+    hit.kind = KIND_EDGE
+    if best_t <= F0 or best_t >= F1:
+        hit.kind = KIND_VERTEX
+    return hit
+
+
+@wp.struct
+class EdgeHit:
+    """Closest points of two segments when interior to both (same frame as the inputs)."""
+
+    valid: int
+    pa: wp.vec3d
+    pb: wp.vec3d
+
+
+@wp.func
+def edge_vs_edge(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> EdgeHit:
+    """Closest points of segments a and b if they are interior to both and the segments are not
+    parallel (sin² of their angle above 1e-10); parallel pairs are left to the vertex sub-contacts."""
+    hit = EdgeHit()
+    hit.valid = 0
+    d1 = a1 - a0
+    d2 = b1 - b0
+    r = a0 - b0
+    aa = wp.dot(d1, d1)
+    ee = wp.dot(d2, d2)
+    bb = wp.dot(d1, d2)
+    cc = wp.dot(d1, r)
+    ff = wp.dot(d2, r)
+    den = aa * ee - bb * bb
+    if den <= wp.float64(1.0e-10) * aa * ee:
+        return hit
+    s = (bb * ff - cc * ee) / den
+    t = (aa * ff - bb * cc) / den
+    eps = wp.float64(1.0e-9)
+    if s <= eps or s >= F1 - eps or t <= eps or t >= F1 - eps:
+        return hit
+    hit.valid = 1
+    hit.pa = a0 + s * d1
+    hit.pb = b0 + t * d2
+    return hit
+
+
+@wp.func
+def separated(g: ShapeGeometry, sa: int, sb: int, R_ab: wp.quatd, t_ab: wp.vec3d, gap: wp.float64) -> bool:
+    """Separating-axis filter with early exit: True if some face plane of B has every vertex of A
+    (mapped into B's frame by R_ab, t_ab) farther out than gap = r_A + r_B."""
+    fb0 = g.face_start[sb]
+    va0 = g.vert_start[sa]
+    nva = g.vert_count[sa]
+    for f in range(g.face_count[sb]):
+        n = g.face_normal[fb0 + f]
+        d = g.face_offset[fb0 + f] + gap
+        all_out = bool(True)
+        for k in range(nva):
+            if all_out:
+                if wp.dot(n, wp.quat_rotate(R_ab, g.vert[va0 + k]) + t_ab) <= d:
+                    all_out = False
+        if all_out:
+            return True
+    return False
