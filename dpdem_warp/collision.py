@@ -67,12 +67,14 @@ class CollisionPipeline:
             h.key = wp.zeros(cap, dtype=wp.int32, device=dev)
             h.slip = wp.zeros(cap, dtype=wp.vec3d, device=dev)
             h.used = wp.zeros(1, dtype=wp.int32, device=dev)
+            h.stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
             return h
 
         self.hist = [history(), history()]
         self.parity = 0
         self.tmp_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.tmp_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+        self.tmp_stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
         self.x_ref = wp.zeros_like(state.x)
         self.q_ref = wp.zeros_like(state.q)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -83,6 +85,7 @@ class CollisionPipeline:
         self.diag.count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.diag.depth = wp.zeros(1, dtype=wp.float64, device=dev)
         self.diag.normal = wp.zeros(1, dtype=wp.vec3d, device=dev)
+        self.diag.energy = wp.zeros(1, dtype=wp.float64, device=dev)
         self.adjacency = model.extras.get("bond_adjacency") or self._empty_adjacency(n)
         self.bond_intact = model.extras.get("bond_intact") or wp.zeros(1, dtype=wp.int32, device=dev)
         self.n_rebuilds = 0
@@ -97,13 +100,14 @@ class CollisionPipeline:
         return a
 
     def enable_diagnostics(self) -> None:
-        """Per-slot narrow-phase output (count, deepest overlap, its normal) after each step."""
+        """Per-slot narrow-phase output (count, deepest overlap, its normal, elastic energy) after each step."""
         n = self.model.n_bodies * self.M
         dev = self.model.device
         self.diag.on = 1
         self.diag.count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.diag.depth = wp.zeros(n, dtype=wp.float64, device=dev)
         self.diag.normal = wp.zeros(n, dtype=wp.vec3d, device=dev)
+        self.diag.energy = wp.zeros(n, dtype=wp.float64, device=dev)
 
     def rebuild(self, state, bodies) -> None:
         """Rebuild the pair list now (launches only; capturable)."""
@@ -114,10 +118,11 @@ class CollisionPipeline:
                                       self.small_bound_max, self.skin, self.adjacency, self.pairs_new, self.errors],
                   device=dev)
         h = self.hist[self.parity]
-        wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h.start, h.count, self.tmp_start,
-                                                 self.tmp_count], device=dev)
+        wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h.start, h.count, h.stiff,
+                                                 self.tmp_start, self.tmp_count, self.tmp_stiff], device=dev)
         wp.copy(h.start, self.tmp_start)
         wp.copy(h.count, self.tmp_count)
+        wp.copy(h.stiff, self.tmp_stiff)
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
         wp.copy(self.x_ref, state.x)

@@ -64,13 +64,12 @@ class Model:
         b.shape, b.material, b.inv_mass, b.flags = self.body_shape, self.body_material, self.inv_mass, self.body_flags
         return b
 
-    def contact_law(self, dt: float, calibration_speed: float, cone_tol: float, support_tol: float) -> ContactLaw:
+    def contact_law(self, dt: float, calibration_speed: float, blend: float) -> ContactLaw:
         tables = self.materials.contact_tables(calibration_speed)
         law = ContactLaw()
         law.n_mat = len(self.materials.materials)
         for k, v in tables.items():
             setattr(law, k, wp.array(v, dtype=wp.float64, device=self.device))
         law.dt = dt
-        law.cone_tol = cone_tol
-        law.support_tol = support_tol
+        law.blend = blend
         return law

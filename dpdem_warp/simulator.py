@@ -32,7 +32,7 @@ class Simulator:
     def __init__(self, model, state, dt: float | None = None, dt_factor: float = 0.1,
                  reference_speed: float | None = None, calibration_speed: float | None = None,
                  skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 24,
-                 history_per_body: int = 16, cone_tol: float = 0.02, support_tol: float = 1e-3,
+                 history_per_body: int = 16, blend: float = 0.1,
                  phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
         self.model, self.state = model, state
         self.device = model.device
@@ -52,7 +52,7 @@ class Simulator:
         self.skin = float(skin if skin is not None else 0.2 * small.max())
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
                                            history_per_body)
-        self.law = model.contact_law(self.dt, self.calibration_speed, cone_tol, support_tol)
+        self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=self.device)
@@ -113,6 +113,44 @@ class Simulator:
             if callback is not None and self.steps_done >= next_cb:
                 callback(self)
                 next_cb += every
+
+    def checkpoint_arrays(self) -> dict:
+        """Every device array whose contents a restart needs (name -> wp.array). Restoring them in
+        place (``wp.copy``) into a Simulator built from the same scene continues the run exactly."""
+        c = self.collision
+        out = {f"state/{k}": getattr(self.state, k) for k in ("x", "q", "v", "w", "f", "t")}
+        out["solver/step_counter"] = self.step_counter
+        for name in ("count", "other", "bond"):
+            out[f"contact/pairs/{name}"] = getattr(c.pairs, name)
+        for side, h in enumerate(c.hist):
+            for name in ("start", "count", "key", "slip", "used", "stiff"):
+                out[f"contact/history{side}/{name}"] = getattr(h, name)
+        out["contact/x_ref"], out["contact/q_ref"] = c.x_ref, c.q_ref
+        out["contact/steps_since"] = c.steps_since
+        for k, p in enumerate(self.phases):
+            if hasattr(p, "checkpoint_arrays"):
+                out.update({f"phase{k}/{n}": a for n, a in p.checkpoint_arrays().items()})
+        return out
+
+    def checkpoint_scalars(self) -> dict:
+        """Host-side counters a restart needs."""
+        return {"steps_done": self.steps_done, "parity": self.collision.parity, "dt": self.dt}
+
+    def restore(self, arrays: dict, scalars: dict) -> None:
+        """Load a checkpoint written from checkpoint_arrays()/checkpoint_scalars()."""
+        mine = self.checkpoint_arrays()
+        missing = sorted(set(mine) - set(arrays))
+        if missing:
+            raise SimulationError(f"checkpoint lacks {missing[:5]}... (written by another scene or version?)")
+        for name, dst in mine.items():
+            src = arrays[name]
+            if tuple(src.shape) != tuple(dst.numpy().shape):
+                raise SimulationError(f"checkpoint array {name} has shape {src.shape}, this scene needs "
+                                      f"{dst.numpy().shape}")
+            dst.assign(src)
+        self.steps_done = int(scalars["steps_done"])
+        self.collision.parity = int(scalars["parity"])
+        self._graph = None
 
     def check(self) -> None:
         """Raise SimulationError on a NaN or a buffer overflow flagged by the device."""

@@ -121,8 +121,10 @@ def carry_history(
     new_pairs: PairList,
     old_start: wp.array(dtype=wp.int32),
     old_count: wp.array(dtype=wp.int32),
+    old_stiff: wp.array(dtype=wp.float64),
     new_start: wp.array(dtype=wp.int32),
     new_count: wp.array(dtype=wp.int32),
+    new_stiff: wp.array(dtype=wp.float64),
 ):
     """Thread per new slot: point the pair at its tangential history under the old list, if any,
     so that history survives rebuilds (the pool entries themselves stay where they are)."""
@@ -130,6 +132,7 @@ def carry_history(
     M = new_pairs.max_per_body
     i = s / M
     new_count[s] = 0
+    new_stiff[s] = F0
     if s - i * M >= new_pairs.count[i]:
         return
     j = new_pairs.other[s]
@@ -138,3 +141,4 @@ def carry_history(
         if old_pairs.other[o] == j:
             new_start[s] = old_start[o]
             new_count[s] = old_count[o]
+            new_stiff[s] = old_stiff[o]

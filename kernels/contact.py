@@ -12,7 +12,7 @@ Forces are summed per pair in registers, then added to both bodies with atomics.
 """
 import warp as wp
 
-from .geometry import F0, HALF, ShapeGeometry, closest_on_segment, in_edge_cone, is_support_vertex
+from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
 from .narrow_phase import KIND_EDGE, KIND_FACE, KIND_VERTEX, edge_vs_edge, separated, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
@@ -60,8 +60,7 @@ class ContactLaw:
     mu: wp.array(dtype=wp.float64)  # Coulomb friction coefficient
     damp: wp.array(dtype=wp.float64)  # β(e) v_cal^(-1/5) [(s/m)^(1/5)]
     dt: wp.float64  # time step [s]
-    cone_tol: wp.float64  # angular tolerance of the edge normal-cone test [rad]
-    support_tol: wp.float64  # relative tolerance of the vertex support test (× bounding radius)
+    blend: wp.float64  # width of the support-margin blend of sub-contact weights (sine of an angle)
 
 
 @wp.struct
@@ -83,6 +82,7 @@ class History:
     key: wp.array(dtype=wp.int32)  # feature key of the sub-contact
     slip: wp.array(dtype=wp.vec3d)  # tangential spring displacement δ_s, world frame [m]
     used: wp.array(dtype=wp.int32)  # [1] entries allocated this step
+    stiff: wp.array(dtype=wp.float64)  # per pair slot: sum of w k_n over its sub-contacts [N/m^1.5]
 
 
 @wp.struct
@@ -93,12 +93,199 @@ class Diagnostics:
     count: wp.array(dtype=wp.int32)  # sub-contacts of the pair
     depth: wp.array(dtype=wp.float64)  # largest overlap δ [m]
     normal: wp.array(dtype=wp.vec3d)  # its normal, A -> B, world
+    energy: wp.array(dtype=wp.float64)  # elastic energy stored in the pair's springs [J]
 
 
 @wp.struct
 class SubForce:
-    f: wp.vec3d  # force on B at the contact point, world [N]
+    f_visc: wp.vec3d  # damping + tangential force on B at the contact point, world [N]
+    f_el: wp.float64  # elastic normal force magnitude w k_n δ^1.5 [N]
     slip: wp.vec3d  # updated δ_s [m]
+    energy: wp.float64  # elastic energy: 2/5 w k_n δ^2.5 + 2/5 k_s |δ_s|^2.5 [J]
+
+
+FOUR_THIRDS = wp.constant(wp.float64(4.0) / wp.float64(3.0))
+TWO_THIRDS = wp.constant(wp.float64(2.0) / wp.float64(3.0))
+TWO_FIFTHS = wp.constant(wp.float64(2.0) / wp.float64(5.0))
+THREE_FIFTHS = wp.constant(wp.float64(3.0) / wp.float64(5.0))
+
+
+@wp.struct
+class SubGeometry:
+    """One sub-contact of a pair, from its feature index k (world frame; n from A to B)."""
+
+    valid: int
+    key: int  # feature key (tangential history)
+    delta: wp.float64  # overlap r_A + r_B - d [m]
+    n: wp.vec3d
+    c: wp.vec3d  # contact point: middle of the overlap [m]
+    rstar: wp.float64  # effective radius of the touching features [m]
+    weight: wp.float64  # in (0, 1]: hand-over weight between feature families
+    exact_couple: int  # 1: vertex on a face; the weight's gradient is the analytic couple below
+    couple: wp.vec3d  # torque on A per unit φ from the weight's gradient (B gets the opposite)
+
+
+@wp.func
+def end_margin(v: wp.vec3d, u: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> wp.float64:
+    """Support margin of segment end v (other end u) toward segment b: 0 when the closest point
+    of the segment to b reaches v (where v's own vertex sub-contact takes over)."""
+    q = b0 + closest_on_segment(v, b0, b1) * (b1 - b0)
+    return wp.dot(wp.normalize(u - v), wp.normalize(q - v))
+
+
+@wp.func
+def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64) -> wp.float64:
+    """Weight of an edge-edge sub-contact: 1 away from the edge ends, 0 when its closest points
+    reach an end, where the vertex sub-contact (whose weight rises there) takes over."""
+    w = ramp(end_margin(a0, a1, b0, b1) / blend) * ramp(end_margin(a1, a0, b0, b1) / blend)
+    return w * ramp(end_margin(b0, b1, a0, a1) / blend) * ramp(end_margin(b1, b0, a0, a1) / blend)
+
+
+@wp.func
+def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
+                qb: wp.quatd, blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair (A, B): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex
+    of B against P_A; else an edge pair (edge of A, edge of B) by its crossing point."""
+    out = SubGeometry()
+    out.valid = 0
+    out.weight = F0
+    out.exact_couple = 0
+    out.couple = wp.vec3d(F0, F0, F0)
+    ra = geom.radius[sa]
+    rb = geom.radius[sb]
+    gap = ra + rb
+    nva = geom.vert_count[sa]
+    nvb = geom.vert_count[sb]
+    R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
+    t_ab = wp.quat_rotate_inv(qb, xa - xb)
+    R_ba = wp.quat_inverse(R_ab)
+    t_ba = wp.quat_rotate_inv(qa, xb - xa)
+    out.key = k
+    if k < nva:
+        p = wp.quat_rotate(R_ab, geom.vert[geom.vert_start[sa] + k]) + t_ab
+        if wp.length(p) > geom.bound[sb] - rb + gap:
+            return out
+        h = vertex_vs_polyhedron(geom, sb, p, wp.float64(1.0e-9) * geom.bound[sb])
+        out.delta = gap - h.sep
+        if out.delta <= F0:
+            return out
+        n_b = -h.normal
+        sm = support_margin(geom, sa, k, wp.quat_rotate(R_ba, n_b))
+        out.weight = F1 - ramp(sm.value / blend)
+        out.rstar = ra
+        out.n = wp.quat_rotate(qb, n_b)
+        out.c = wp.quat_rotate(qb, HALF * (p + ra * n_b + h.point - rb * n_b)) + xb
+        if h.kind == KIND_FACE:  # U = w(m) φ, m = n·u with n fixed to B: d/dθ_A m = u × n
+            out.exact_couple = 1
+            out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qa, sm.direction), out.n)
+    elif k < nva + nvb:
+        kb = k - nva
+        out.key = KEY_VB + kb
+        p = wp.quat_rotate(R_ba, geom.vert[geom.vert_start[sb] + kb]) + t_ba
+        if wp.length(p) > geom.bound[sa] - ra + gap:
+            return out
+        h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
+        out.delta = gap - h.sep
+        if out.delta <= F0:
+            return out
+        n_a = h.normal
+        sm = support_margin(geom, sb, kb, -wp.quat_rotate(R_ab, n_a))
+        out.weight = F1 - ramp(sm.value / blend)
+        out.rstar = rb
+        out.n = wp.quat_rotate(qa, n_a)
+        out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
+        if h.kind == KIND_FACE:  # m = (-n)·u with u fixed to B, n fixed to A
+            out.exact_couple = 1
+            out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qb, sm.direction), out.n)
+    else:
+        neb = geom.edge_count[sb]
+        ke = k - nva - nvb
+        ea = ke / neb
+        eb = ke - ea * neb
+        out.key = 2 * KEY_VB + ea * KEY_VB + eb
+        va0 = geom.vert_start[sa]
+        vb0 = geom.vert_start[sb]
+        eva = geom.edge_v[geom.edge_start[sa] + ea]
+        a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
+        a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
+        tt = closest_on_segment(wp.vec3d(F0, F0, F0), a0, a1)
+        if wp.length(a0 + tt * (a1 - a0)) > geom.bound[sb] - rb + gap:
+            return out
+        evb = geom.edge_v[geom.edge_start[sb] + eb]
+        b0 = geom.vert[vb0 + evb[0]]
+        b1 = geom.vert[vb0 + evb[1]]
+        eh = edge_vs_edge(a0, a1, b0, b1)
+        if eh.valid == 0:
+            return out
+        # the crossing point on B's edge against P_A: its distance is continuous whether A's
+        # closest feature is edge a itself or one of a's two faces (an edge lying over a face and
+        # crossing its boundary), so no normal-cone switch is needed
+        efa = geom.edge_f[geom.edge_start[sa] + ea]
+        p = wp.quat_rotate(R_ba, eh.pb) + t_ba
+        h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
+        out.delta = gap - h.sep
+        near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
+            h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
+        if out.delta <= F0 or not near_a:
+            return out
+        out.weight = edge_end_weight(a0, a1, b0, b1, blend)
+        out.rstar = wp.sqrt(ra * rb)
+        n_a = h.normal
+        out.n = wp.quat_rotate(qa, n_a)
+        out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
+    out.valid = int(out.weight > F0)
+    return out
+
+
+@wp.func
+def elastic_energy(estar: wp.float64, g: SubGeometry) -> wp.float64:
+    """Weighted Hertz energy w · 2/5 k_n δ^2.5 of a sub-contact [J]."""
+    if g.valid == 0:
+        return F0
+    kn = FOUR_THIRDS * estar * wp.sqrt(g.rstar)
+    return g.weight * TWO_FIFTHS * kn * g.delta * g.delta * wp.sqrt(g.delta)
+
+
+@wp.struct
+class PairWrench:
+    """Generalised elastic forces of one sub-contact: force and torque (about the COM) on A and B."""
+
+    fa: wp.vec3d
+    ta: wp.vec3d
+    fb: wp.vec3d
+    tb: wp.vec3d
+
+
+@wp.func
+def elastic_wrench_fd(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
+                      qb: wp.quatd, blend: wp.float64, estar: wp.float64) -> PairWrench:
+    """-∇ of the weighted elastic energy of sub-contact k by central differences over the 12 rigid
+    degrees of freedom. Used only while a weight is between 0 and 1 and has no analytic gradient,
+    so that hand-overs between feature families stay conservative."""
+    out = PairWrench()
+    hx = wp.float64(1.0e-7) * (geom.bound[sa] + geom.bound[sb])
+    for i in range(3):
+        e = wp.vec3d(F0, F0, F0)
+        e[i] = F1
+        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa + hx * e, qa, xb, qb, blend))
+        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa - hx * e, qa, xb, qb, blend))
+        out.fa[i] = -(up - dn) / (wp.float64(2.0) * hx)
+        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb + hx * e, qb, blend))
+        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb - hx * e, qb, blend))
+        out.fb[i] = -(up - dn) / (wp.float64(2.0) * hx)
+        ha = hx / geom.bound[sa]
+        qp = wp.quat_from_axis_angle(e, ha) * qa
+        qm = wp.quat_from_axis_angle(e, -ha) * qa
+        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qp, xb, qb, blend))
+        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qm, xb, qb, blend))
+        out.ta[i] = -(up - dn) / (wp.float64(2.0) * ha)
+        hb = hx / geom.bound[sb]
+        qp = wp.quat_from_axis_angle(e, hb) * qb
+        qm = wp.quat_from_axis_angle(e, -hb) * qb
+        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb, qp, blend))
+        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb, qm, blend))
+        out.tb[i] = -(up - dn) / (wp.float64(2.0) * hb)
+    return out
 
 
 @wp.func
@@ -111,17 +298,23 @@ def find_slip(h: History, start: int, count: int, key: int) -> wp.vec3d:
 
 
 @wp.func
-def hertz_force(
-    law: ContactLaw, mp: int, m_eff: wp.float64, rstar: wp.float64, delta: wp.float64,
-    n: wp.vec3d, v_rel: wp.vec3d, slip_old: wp.vec3d,
-) -> SubForce:
-    """Force on B of one sub-contact (n from A to B, v_rel = velocity of B minus A at the point)."""
+def hertz_force(law: ContactLaw, mp: int, m_eff: wp.float64, k_pair: wp.float64, g: SubGeometry,
+                v_rel: wp.vec3d, slip_old: wp.vec3d) -> SubForce:
+    """Force on B of one sub-contact (v_rel = velocity of B minus A at the contact point).
+
+    Damping: C_i = β w k_i (m*/K)^(2/5) with K the pair's total w k over its sub-contacts (last
+    step's), so n parallel sub-contacts damp like one contact of stiffness K (restitution holds
+    for a resting face as for a vertex)."""
     out = SubForce()
-    kn = wp.float64(4.0 / 3.0) * law.estar[mp] * wp.sqrt(rstar)
-    cn = law.damp[mp] * wp.pow(kn, wp.float64(0.6)) * wp.pow(m_eff, wp.float64(0.4))
+    kn = g.weight * FOUR_THIRDS * law.estar[mp] * wp.sqrt(g.rstar)
+    K = wp.max(k_pair, kn)
+    cn = law.damp[mp] * kn * wp.pow(m_eff / K, TWO_FIFTHS)
+    n = g.n
+    delta = g.delta
     vn = wp.dot(v_rel, n)
     sq = wp.sqrt(delta)
-    fn = wp.max(kn * delta * sq - cn * sq * vn, F0)
+    f_el = kn * delta * sq
+    fn = wp.max(f_el - cn * sq * vn, F0)
     # tangential spring: carry δ_s into the current tangent plane (keep its length), then add v_t dt
     s_len = wp.length(slip_old)
     slip = slip_old - wp.dot(slip_old, n) * n
@@ -135,13 +328,17 @@ def hertz_force(
     ftl = ks * sl * wp.sqrt(sl)
     cap = law.mu[mp] * fn
     if ftl > cap:
-        if ftl > F0:
+        if cap > F0:
             ft = ft * (cap / ftl)
-            slip = slip * (wp.pow(cap / ks, wp.float64(2.0 / 3.0)) / sl)
-        if cap <= F0:
+            slip = slip * (wp.pow(cap / ks, TWO_THIRDS) / sl)
+        else:
+            ft = wp.vec3d(F0, F0, F0)
             slip = wp.vec3d(F0, F0, F0)
-    out.f = fn * n + ft
+    out.f_visc = (fn - f_el) * n + ft
+    out.f_el = f_el
     out.slip = slip
+    sl = wp.length(slip)
+    out.energy = TWO_FIFTHS * (kn * delta * delta * sq + ks * sl * sl * wp.sqrt(sl))
     return out
 
 
@@ -161,9 +358,11 @@ def contact_forces(
     M = pairs.max_per_body
     a = slot / M
     hist_out.count[slot] = 0
+    hist_out.stiff[slot] = F0
     if diag.on == 1:
         diag.count[slot] = 0
         diag.depth[slot] = F0
+        diag.energy[slot] = F0
     if slot - a * M >= pairs.count[a]:
         return
     bnd = pairs.bond[slot]
@@ -179,16 +378,11 @@ def contact_forces(
         return
     qa = bodies.q[a]
     qb = bodies.q[b]
-    ra = geom.radius[sa]
-    rb = geom.radius[sb]
-    gap = ra + rb
-    R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
-    t_ab = wp.quat_rotate_inv(qb, xa - xb)
-    R_ba = wp.quat_inverse(R_ab)
-    t_ba = wp.quat_rotate_inv(qa, xb - xa)
-    if separated(geom, sa, sb, R_ab, t_ab, gap):
+    gap = geom.radius[sa] + geom.radius[sb]
+    R_ab = wp.quat_inverse(qb) * qa
+    if separated(geom, sa, sb, R_ab, wp.quat_rotate_inv(qb, xa - xb), gap):
         return
-    if separated(geom, sb, sa, R_ba, t_ba, gap):
+    if separated(geom, sb, sa, wp.quat_inverse(R_ab), wp.quat_rotate_inv(qa, xb - xa), gap):
         return
 
     va = bodies.v[a]
@@ -197,12 +391,10 @@ def contact_forces(
     wb = bodies.w[b]
     m_eff = wp.float64(1.0) / (bodies.inv_mass[a] + bodies.inv_mass[b])
     mp = bodies.material[a] * law.n_mat + bodies.material[b]
-    r_edge = F0
-    if gap > F0:
-        r_edge = ra * rb / gap
-    face_tol = wp.float64(1.0e-9) * geom.bound[sb]
+    estar = law.estar[mp]
     h_start = hist_in.start[slot]
     h_count = hist_in.count[slot]
+    k_pair = hist_in.stiff[slot]
 
     keys = vec_sub_i()
     slip_x = vec_sub_d()
@@ -215,105 +407,41 @@ def contact_forces(
     tb = wp.vec3d(F0, F0, F0)
     best_depth = F0
     best_n = wp.vec3d(F0, F0, F0)
+    energy = F0
+    stiff = F0
     overflow = int(0)
 
-    va0 = geom.vert_start[sa]
-    vb0 = geom.vert_start[sb]
-    nva = geom.vert_count[sa]
-    nvb = geom.vert_count[sb]
-    base_a = geom.bound[sa] - ra
-    base_b = geom.bound[sb] - rb
-
-    # three feature families: 0 vertices of A vs P_B, 1 vertices of B vs P_A, 2 edges of A vs edges of B
-    nea = geom.edge_count[sa]
-    neb = geom.edge_count[sb]
-    n_feat = nva + nvb + nea * neb
+    n_feat = geom.vert_count[sa] + geom.vert_count[sb] + geom.edge_count[sa] * geom.edge_count[sb]
     for k in range(n_feat):
-        valid = int(0)
-        delta = F0
-        n_w = wp.vec3d(F0, F0, F0)
-        c_w = wp.vec3d(F0, F0, F0)
-        rstar = r_edge
-        key = k
-        if k < nva:
-            p = wp.quat_rotate(R_ab, geom.vert[va0 + k]) + t_ab
-            if wp.length(p) <= base_b + gap:
-                h = vertex_vs_polyhedron(geom, sb, p, face_tol)
-                delta = gap - h.sep
-                if delta > F0:
-                    n_b = -h.normal
-                    valid = 1
-                    if h.kind == KIND_FACE:
-                        rstar = ra
-                    else:
-                        if not is_support_vertex(geom, sa, k, wp.quat_rotate(R_ba, n_b), law.support_tol * geom.bound[sa]):
-                            valid = 0
-                    c_b = HALF * (p + ra * n_b + h.point - rb * n_b)
-                    n_w = wp.quat_rotate(qb, n_b)
-                    c_w = wp.quat_rotate(qb, c_b) + xb
-        elif k < nva + nvb:
-            kb = k - nva
-            key = KEY_VB + kb
-            p = wp.quat_rotate(R_ba, geom.vert[vb0 + kb]) + t_ba
-            if wp.length(p) <= base_a + gap:
-                h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
-                delta = gap - h.sep
-                if delta > F0 and h.kind != KIND_VERTEX:  # vertex-vertex is counted from A's side
-                    n_a = h.normal
-                    valid = 1
-                    if h.kind == KIND_FACE:
-                        rstar = rb
-                    else:
-                        if not is_support_vertex(geom, sb, kb, -wp.quat_rotate(R_ab, n_a), law.support_tol * geom.bound[sb]):
-                            valid = 0
-                    c_a = HALF * (h.point + ra * n_a + p - rb * n_a)
-                    n_w = wp.quat_rotate(qa, n_a)
-                    c_w = wp.quat_rotate(qa, c_a) + xa
-        else:
-            ke = k - nva - nvb
-            ea = ke / neb
-            eb = ke - ea * neb
-            key = 2 * KEY_VB + ea * KEY_VB + eb
-            eva = geom.edge_v[geom.edge_start[sa] + ea]
-            a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-            a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-            tt = closest_on_segment(wp.vec3d(F0, F0, F0), a0, a1)
-            if wp.length(a0 + tt * (a1 - a0)) <= base_b + gap:
-                evb = geom.edge_v[geom.edge_start[sb] + eb]
-                b0 = geom.vert[vb0 + evb[0]]
-                b1 = geom.vert[vb0 + evb[1]]
-                eh = edge_vs_edge(a0, a1, b0, b1)
-                if eh.valid == 1:
-                    efa = geom.edge_f[geom.edge_start[sa] + ea]
-                    efb = geom.edge_f[geom.edge_start[sb] + eb]
-                    fa0 = geom.face_start[sa]
-                    fb0 = geom.face_start[sb]
-                    na0 = wp.quat_rotate(R_ab, geom.face_normal[fa0 + efa[0]])
-                    na1 = wp.quat_rotate(R_ab, geom.face_normal[fa0 + efa[1]])
-                    n_b = wp.normalize(wp.cross(a1 - a0, b1 - b0))
-                    if wp.dot(n_b, na0 + na1) < F0:
-                        n_b = -n_b
-                    sep = wp.dot(eh.pb - eh.pa, n_b)
-                    delta = gap - sep
-                    if delta > F0:
-                        if in_edge_cone(na0, na1, n_b, law.cone_tol):
-                            if in_edge_cone(geom.face_normal[fb0 + efb[0]], geom.face_normal[fb0 + efb[1]], -n_b, law.cone_tol):
-                                valid = 1
-                                c_b = HALF * (eh.pa + ra * n_b + eh.pb - rb * n_b)
-                                n_w = wp.quat_rotate(qb, n_b)
-                                c_w = wp.quat_rotate(qb, c_b) + xb
-        if valid == 1:
-            v_rel = (vb + wp.cross(wb, c_w - xb)) - (va + wp.cross(wa, c_w - xa))
-            sf = hertz_force(law, mp, m_eff, rstar, delta, n_w, v_rel, find_slip(hist_in, h_start, h_count, key))
-            fb = fb + sf.f
-            tb = tb + wp.cross(c_w - xb, sf.f)
-            fa = fa - sf.f
-            ta = ta - wp.cross(c_w - xa, sf.f)
-            if delta > best_depth:
-                best_depth = delta
-                best_n = n_w
+        g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, law.blend)
+        if g.valid == 1:
+            c = g.c
+            v_rel = (vb + wp.cross(wb, c - xb)) - (va + wp.cross(wa, c - xa))
+            sf = hertz_force(law, mp, m_eff, k_pair, g, v_rel, find_slip(hist_in, h_start, h_count, g.key))
+            fb = fb + sf.f_visc
+            tb = tb + wp.cross(c - xb, sf.f_visc)
+            fa = fa - sf.f_visc
+            ta = ta - wp.cross(c - xa, sf.f_visc)
+            if g.weight < F1 and g.exact_couple == 0:
+                el = elastic_wrench_fd(geom, sa, sb, k, xa, qa, xb, qb, law.blend, estar)
+                fa = fa + el.fa
+                ta = ta + el.ta
+                fb = fb + el.fb
+                tb = tb + el.tb
+            else:
+                fel = sf.f_el * g.n
+                phi = elastic_energy(estar, g) / g.weight
+                fb = fb + fel
+                tb = tb + wp.cross(c - xb, fel) + phi * g.couple
+                fa = fa - fel
+                ta = ta - wp.cross(c - xa, fel) - phi * g.couple
+            energy += sf.energy
+            stiff += g.weight * FOUR_THIRDS * estar * wp.sqrt(g.rstar)
+            if g.delta > best_depth:
+                best_depth = g.delta
+                best_n = g.n
             if nsub < MAX_SUB:
-                keys[nsub] = key
+                keys[nsub] = g.key
                 slip_x[nsub] = sf.slip[0]
                 slip_y[nsub] = sf.slip[1]
                 slip_z[nsub] = sf.slip[2]
@@ -326,12 +454,14 @@ def contact_forces(
         diag.count[slot] = nsub
         diag.depth[slot] = best_depth
         diag.normal[slot] = best_n
+        diag.energy[slot] = energy
     if nsub == 0:
         return
     wp.atomic_add(bodies.f, a, fa)
     wp.atomic_add(bodies.t, a, ta)
     wp.atomic_add(bodies.f, b, fb)
     wp.atomic_add(bodies.t, b, tb)
+    hist_out.stiff[slot] = stiff
     base = wp.atomic_add(hist_out.used, 0, nsub)
     if base + nsub > hist_out.key.shape[0]:
         errors[ERR_POOL_OVERFLOW] = 1

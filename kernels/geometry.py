@@ -68,29 +68,40 @@ def closest_on_segment(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d) -> wp.float64:
     return t
 
 
+@wp.struct
+class SupportMargin:
+    """How far a vertex is from being the support point of its shape in a direction n."""
+
+    value: wp.float64  # max over the other vertices u of n·unit(u - v); <= 0 at a support point
+    direction: wp.vec3d  # the unit(u - v) attaining it (body frame)
+
+
 @wp.func
-def is_support_vertex(g: ShapeGeometry, shape: int, v: int, n: wp.vec3d, tol: wp.float64) -> bool:
-    """True if local vertex v maximises n·x over the shape's vertices within tol [m]."""
+def support_margin(g: ShapeGeometry, shape: int, v: int, n: wp.vec3d) -> SupportMargin:
     v0 = g.vert_start[shape]
-    pv = wp.dot(n, g.vert[v0 + v])
-    ok = bool(True)
+    pv = g.vert[v0 + v]
+    out = SupportMargin()
+    out.value = wp.float64(-1.0)
+    out.direction = n
     for k in range(g.vert_count[shape]):
-        if wp.dot(n, g.vert[v0 + k]) > pv + tol:
-            ok = False
-    return ok
+        if k != v:
+            d = wp.normalize(g.vert[v0 + k] - pv)
+            m = wp.dot(n, d)
+            if m > out.value:
+                out.value = m
+                out.direction = d
+    return out
 
 
 @wp.func
-def in_edge_cone(n0: wp.vec3d, n1: wp.vec3d, n: wp.vec3d, tol: wp.float64) -> bool:
-    """True if unit direction n (perpendicular to the edge) lies in the cone spanned by the
-    outward normals n0, n1 of the edge's two faces, with an angular tolerance tol [rad]."""
-    t = wp.cross(n0, n1)
-    tl = wp.length(t)
-    ok = wp.dot(n, n0 + n1) > F0
-    if tl > wp.float64(1e-12):
-        t = t / tl
-        if wp.dot(wp.cross(n0, n), t) < -tol:
-            ok = False
-        if wp.dot(wp.cross(n, n1), t) < -tol:
-            ok = False
-    return ok
+def ramp(x: wp.float64) -> wp.float64:
+    """0 for x <= 0, 1 for x >= 1, smooth (C1) in between."""
+    t = wp.clamp(x, F0, F1)
+    return t * t * (wp.float64(3.0) - wp.float64(2.0) * t)
+
+
+@wp.func
+def ramp_slope(x: wp.float64) -> wp.float64:
+    """d ramp / dx."""
+    t = wp.clamp(x, F0, F1)
+    return wp.float64(6.0) * t * (F1 - t)

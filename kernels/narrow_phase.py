@@ -27,6 +27,7 @@ class VertexHit:
     normal: wp.vec3d  # unit vector from P toward p
     point: wp.vec3d  # closest point on the surface of P [m]
     kind: int  # KIND_FACE | KIND_EDGE | KIND_VERTEX
+    feature: int  # local index of that face, edge or vertex
 
 
 @wp.func
@@ -55,6 +56,7 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
         hit.normal = n
         hit.point = p - best_s * n
         hit.kind = KIND_FACE
+        hit.feature = best_f
         return hit
     if found_face >= 0:
         n = g.face_normal[f0 + found_face]
@@ -62,6 +64,7 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
         hit.normal = n
         hit.point = p - face_s * n
         hit.kind = KIND_FACE
+        hit.feature = found_face
         return hit
     # outside every face prism: the closest point is on an edge or at a vertex
     e0 = g.edge_start[shape]
@@ -69,6 +72,7 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     best_d = wp.float64(1.0e300)
     best_q = p
     best_t = F0
+    best_e = int(0)
     for e in range(g.edge_count[shape]):
         ev = g.edge_v[e0 + e]
         a = g.vert[v0 + ev[0]]
@@ -80,12 +84,18 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
             best_d = d
             best_q = q
             best_t = t
+            best_e = e
     hit.sep = best_d
     hit.normal = (p - best_q) / wp.max(best_d, wp.float64(1.0e-300))
     hit.point = best_q
     hit.kind = KIND_EDGE
+    hit.feature = best_e
     if best_t <= F0 or best_t >= F1:
         hit.kind = KIND_VERTEX
+        ev = g.edge_v[e0 + best_e]
+        hit.feature = ev[0]
+        if best_t >= F1:
+            hit.feature = ev[1]
     return hit
 
 

@@ -1,0 +1,337 @@
+"""Bond forces, damping and failure of the modified RBSM (SPEC §4), plus the small load and
+relaxation kernels of the virtual material tests (dpdem_warp.calibration).
+
+One thread per bond (shared face). The thread reads both body poses once, forms the relative
+transform of body j to body i, and works in body i's frame:
+
+* ``q_rel = q_i⁻¹ q_j q_ji`` (identity at creation), ``δ = R_iᵀ(x_j − x_i) + R_iᵀ R_j t_ji``
+  (zero at creation); point k (body-i frame position p_k) then has the relative displacement
+  ``d_k = p_j − p_i = δ + (R_rel − I) p_k``, evaluated as ``δ + 2w (v×p) + 2 v×(v×p)`` from the
+  quaternion (v, w) so that no difference of nearly equal rotated positions is ever formed;
+* bisector normal ``n = unit(n_i + R_rel n_i)`` (Eq. 5: the normal carried by i and the negated
+  normal carried by j, ``−(−R_rel n_i)``, both in i's frame);
+* ``ε_n = d·n / L_c``, ``ε_t = |d − (d·n)n| / L_c`` (Eq. 5, 7), ``σ = D11 ε_n``, ``τ⃗ = D22 ε_t t``
+  (Eq. 8), force on i at p_i ``A_k(σ n + τ⃗)`` (Eq. 9), the opposite on j at p_j = p_i + d_k;
+  moments about the centres of mass. Tension is positive (SPEC §1).
+* damping (not in the paper): ``A_k γ (√D11 v_n n + √D22 v_t)`` on i with v the velocity of the
+  point as carried by j minus as carried by i, ``γ = 2ζ sqrt(m*/(L_c A))``: with the point shares
+  ``A_k`` summing to A this is ``2ζ sqrt(k m*)`` on the bond's axial (and shear) mode, so ζ is the
+  damping ratio of the two-body pair.
+
+The points' forces and moments are summed in registers; four vec3 atomics per bond add them to
+the bodies. Failure is checked after the force (a point that fails this step stops carrying
+force from the next step): tension ``σ_f > σ_t``, else shear ``τ_f > c + max(−σ_f, 0) tan φ``.
+With ``extrapolate`` (the ``moment`` placement) and every point of the face intact, (σ_f, τ⃗_f)
+at point k is the area-weighted least-squares linear field of the points' (σ, τ⃗), evaluated at
+face corner k: ``σ_f = σ̄ + e_k·Σ A_l σ_l (p_l − c)`` with the per-point geometric vector
+``e_k = J⁺ (x_k − c)`` (J the face's second moment), likewise for τ⃗. Once a face has lost a point
+the remaining points are checked at their own position. Each failure is appended to a
+fixed-capacity log (atomic slot counter; the host raises if the counter passed the capacity).
+
+Precision (SPEC §7): poses and the creation transform (q_ji, t_ji) are float64, so a rigid motion
+gives strains at the 1e-16 level; the per-point geometric constants (p_k, A_k, n_i, 1/L_c, γ,
+e_k) are float32. An error of 1e-7 relative in those moves a point or scales a stiffness by 1e-7
+but cannot create a strain at rest (d_k is exactly zero when q_rel = 1 and δ = 0).
+"""
+import warp as wp
+
+from .contact import FLAG_DYNAMIC, Bodies
+from .geometry import F0, F1, HALF
+
+wp.set_module_options({"enable_backward": False})
+
+MAX_POINTS = 8  # bond points per face (the per-bond intact set is a bit mask; registers hold them all)
+vec_pts = wp.types.vector(length=MAX_POINTS, dtype=wp.float64)
+
+MODE_TENSION = 1
+MODE_SHEAR = 2
+TOT_POINTS = 0  # BreakLog.totals slots: points broken since the start
+TOT_BONDS = 1  # bonds fully broken since the start
+N_TOT = 2
+
+
+@wp.struct
+class BondArrays:
+    """Struct-of-arrays bond data. Per bond b: bodies (i, j), the creation transform from i's frame
+    to j's frame (p_j = R_ji p_i + t_ji), the face normal n0 (i -> j) in i's frame, 1/L_c, the
+    damping factor γ, the points pstart[b] .. pstart[b+1]-1, the intact-point mask and count.
+    Per point: position in i's frame, area share, corner-extrapolation vector, failure state."""
+
+    body: wp.array(dtype=wp.vec2i)
+    q_ji: wp.array(dtype=wp.quatd)
+    t_ji: wp.array(dtype=wp.vec3d)  # [m]
+    normal: wp.array(dtype=wp.vec3f)
+    inv_lc: wp.array(dtype=wp.float32)  # 1 / L_c [1/m]
+    damp: wp.array(dtype=wp.float32)  # γ = 2ζ sqrt(m*/(L_c A)) [kg^0.5 m^-1.5]
+    pstart: wp.array(dtype=wp.int32)  # n_bonds + 1
+    mask: wp.array(dtype=wp.int32)  # bit k set: point pstart[b] + k intact
+    intact: wp.array(dtype=wp.int32)  # number of intact points (the contact kernel reads it)
+    point: wp.array(dtype=wp.vec3f)  # [m], body-i frame
+    area: wp.array(dtype=wp.float32)  # A_k [m^2]
+    extrap: wp.array(dtype=wp.vec3f)  # e_k [1/m^3], body-i frame (moment placement only)
+    point_state: wp.array(dtype=wp.int32)  # 0 intact, MODE_TENSION, MODE_SHEAR (written once)
+
+
+@wp.struct
+class BondLaw:
+    """Material constants of the bond set and switches of the kernel."""
+
+    d11: wp.float64  # E(1-ν)/((1+ν)(1-2ν)) [Pa]
+    d22: wp.float64  # E/(2(1+ν)) [Pa]
+    sqrt_d11: wp.float64
+    sqrt_d22: wp.float64
+    sigma_t: wp.float64  # tensile strength [Pa]
+    cohesion: wp.float64  # c [Pa]
+    tan_phi: wp.float64  # tan of the internal friction angle
+    damped: int  # 1: bond damping on (ζ > 0)
+    extrapolate: int  # 1: failure at the face corners from the points' linear field (moment placement)
+    failure: int  # 1: check failure (0: probe only)
+    forces: int  # 1: add forces to the bodies (0: probe only)
+
+
+@wp.struct
+class BreakLog:
+    """Fixed-capacity device log of point failures (one entry per point, in claim order)."""
+
+    capacity: int
+    count: wp.array(dtype=wp.int32)  # [1] entries claimed since the last drain (may pass the capacity)
+    totals: wp.array(dtype=wp.int32)  # [N_TOT] cumulative counts, see TOT_*
+    step: wp.array(dtype=wp.int32)
+    bond: wp.array(dtype=wp.int32)
+    point: wp.array(dtype=wp.int32)  # local index of the point in its bond
+    mode: wp.array(dtype=wp.int32)
+    pos: wp.array(dtype=wp.vec3d)  # world position of the point (as carried by i) [m]
+    sigma: wp.array(dtype=wp.float64)  # normal stress checked (σ_f) [Pa]
+    tau: wp.array(dtype=wp.float64)  # shear stress checked (τ_f) [Pa]
+    energy: wp.array(dtype=wp.float64)  # elastic energy released by the point [J]
+
+
+@wp.struct
+class BondDiag:
+    """Optional per-point output (on == 1), world frame. Points that are broken are not written."""
+
+    on: int
+    sigma: wp.array(dtype=wp.float64)  # σ at the point [Pa]
+    tau: wp.array(dtype=wp.vec3d)  # τ⃗ at the point [Pa]
+    strain: wp.array(dtype=wp.vec2d)  # (ε_n, ε_t)
+    force: wp.array(dtype=wp.vec3d)  # force on body i at the point, damping included [N]
+    pos: wp.array(dtype=wp.vec3d)  # point as carried by i [m]
+    sigma_f: wp.array(dtype=wp.float64)  # σ_f checked for failure [Pa]
+    tau_f: wp.array(dtype=wp.float64)  # τ_f checked for failure [Pa]
+    energy: wp.array(dtype=wp.float64)  # elastic energy ½ A_k L_c (σ²/D11 + τ²/D22) [J]
+    normal: wp.array(dtype=wp.vec3d)  # per bond: bisector normal [-]
+
+
+@wp.kernel
+def bond_forces(
+    bodies: Bodies,
+    B: BondArrays,
+    law: BondLaw,
+    log: BreakLog,
+    step: wp.array(dtype=wp.int32),
+    diag: BondDiag,
+):
+    b = wp.tid()
+    mask = B.mask[b]
+    if mask == 0:
+        return
+    ij = B.body[b]
+    i = ij[0]
+    j = ij[1]
+    xi = bodies.x[i]
+    qi = bodies.q[i]
+    xj = bodies.x[j]
+    qj = bodies.q[j]
+    q_ij = wp.quat_inverse(qi) * qj  # R_iᵀ R_j
+    q_rel = q_ij * B.q_ji[b]
+    delta = wp.quat_rotate_inv(qi, xj - xi) + wp.quat_rotate(q_ij, B.t_ji[b])
+    qv = wp.vec3d(q_rel[0], q_rel[1], q_rel[2])
+    qw2 = wp.float64(2.0) * q_rel[3]
+    n0 = wp.vec3d(B.normal[b])
+    nb = wp.normalize(n0 + wp.quat_rotate(q_rel, n0))
+    inv_lc = wp.float64(B.inv_lc[b])
+    p0 = B.pstart[b]
+    npt = B.pstart[b + 1] - p0
+
+    v0 = wp.vec3d(F0, F0, F0)
+    om = wp.vec3d(F0, F0, F0)
+    gam = F0
+    if law.damped == 1:
+        gam = wp.float64(B.damp[b])
+        wi = wp.quat_rotate_inv(qi, bodies.w[i])
+        wj = wp.quat_rotate_inv(qi, bodies.w[j])
+        v0 = wp.quat_rotate_inv(qi, bodies.v[j] - bodies.v[i]) + wp.cross(wj, wp.quat_rotate_inv(qi, xi - xj))
+        om = wj - wi
+
+    f_sum = wp.vec3d(F0, F0, F0)
+    t_i = wp.vec3d(F0, F0, F0)
+    t_j = wp.vec3d(F0, F0, F0)
+    # kept for the failure pass
+    sig = vec_pts()
+    tx = vec_pts()
+    ty = vec_pts()
+    tz = vec_pts()
+    # area-weighted sums for the linear stress field (extrapolate)
+    a_sum = F0
+    c_sum = wp.vec3d(F0, F0, F0)
+    s0 = F0
+    s1 = wp.vec3d(F0, F0, F0)
+    t0 = wp.vec3d(F0, F0, F0)
+    t1 = wp.mat33d()
+    for k in range(npt):
+        if (mask & (1 << k)) != 0:
+            p = wp.vec3d(B.point[p0 + k])
+            ak = wp.float64(B.area[p0 + k])
+            c1 = wp.cross(qv, p)
+            d = delta + qw2 * c1 + wp.float64(2.0) * wp.cross(qv, c1)
+            dn = wp.dot(d, nb)
+            dtan = d - dn * nb
+            s = law.d11 * dn * inv_lc
+            tv = (law.d22 * inv_lc) * dtan
+            f = ak * (s * nb + tv)
+            if law.damped == 1:
+                vr = v0 + wp.cross(om, p)
+                vn = wp.dot(vr, nb)
+                f = f + (ak * gam) * (law.sqrt_d11 * vn * nb + law.sqrt_d22 * (vr - vn * nb))
+            f_sum = f_sum + f
+            t_i = t_i + wp.cross(p, f)
+            t_j = t_j + wp.cross(p + d, f)
+            sig[k] = s
+            tx[k] = tv[0]
+            ty[k] = tv[1]
+            tz[k] = tv[2]
+            if law.extrapolate == 1:
+                a_sum += ak
+                c_sum = c_sum + ak * p
+                s0 += ak * s
+                s1 = s1 + (ak * s) * p
+                t0 = t0 + ak * tv
+                t1 = t1 + ak * wp.outer(tv, p)
+            if diag.on == 1:
+                g = p0 + k
+                diag.sigma[g] = s
+                diag.tau[g] = wp.quat_rotate(qi, tv)
+                diag.strain[g] = wp.vec2d(dn * inv_lc, wp.length(dtan) * inv_lc)
+                diag.force[g] = wp.quat_rotate(qi, f)
+                diag.pos[g] = xi + wp.quat_rotate(qi, p)
+                diag.energy[g] = HALF * ak / inv_lc * (s * s / law.d11 + wp.dot(tv, tv) / law.d22)
+    if diag.on == 1:
+        diag.normal[b] = wp.quat_rotate(qi, nb)
+
+    if law.forces == 1:
+        fw = wp.quat_rotate(qi, f_sum)
+        wp.atomic_add(bodies.f, i, fw)
+        wp.atomic_add(bodies.t, i, wp.quat_rotate(qi, t_i))
+        wp.atomic_add(bodies.f, j, -fw)
+        wp.atomic_add(bodies.t, j, -(wp.quat_rotate(qi, t_j) + wp.cross(xi - xj, fw)))
+
+    if law.failure == 0:
+        return
+    full = (1 << npt) - 1
+    use_field = law.extrapolate == 1 and mask == full
+    cen = wp.vec3d(F0, F0, F0)
+    s_bar = F0
+    m_s = wp.vec3d(F0, F0, F0)
+    t_bar = wp.vec3d(F0, F0, F0)
+    m_t = wp.mat33d()
+    if use_field:
+        cen = c_sum / a_sum
+        s_bar = s0 / a_sum
+        m_s = s1 - s0 * cen
+        t_bar = t0 / a_sum
+        m_t = t1 - wp.outer(t0, cen)
+    new_mask = mask
+    lost = int(0)
+    for k in range(npt):
+        bit = 1 << k
+        if (mask & bit) != 0:
+            tv = wp.vec3d(tx[k], ty[k], tz[k])
+            sf = sig[k]
+            tf = wp.length(tv)
+            if use_field:
+                e = wp.vec3d(B.extrap[p0 + k])
+                sf = s_bar + wp.dot(e, m_s)
+                tf = wp.length(t_bar + m_t * e)
+            if diag.on == 1:
+                diag.sigma_f[p0 + k] = sf
+                diag.tau_f[p0 + k] = tf
+            mode = int(0)
+            if sf > law.sigma_t:
+                mode = MODE_TENSION
+            elif tf > law.cohesion + wp.max(-sf, F0) * law.tan_phi:
+                mode = MODE_SHEAR
+            if mode != 0:
+                new_mask = new_mask & (~bit)
+                lost += 1
+                B.point_state[p0 + k] = mode
+                slot = wp.atomic_add(log.count, 0, 1)
+                if slot < log.capacity:
+                    p = wp.vec3d(B.point[p0 + k])
+                    ak = wp.float64(B.area[p0 + k])
+                    log.step[slot] = step[0]
+                    log.bond[slot] = b
+                    log.point[slot] = k
+                    log.mode[slot] = mode
+                    log.pos[slot] = xi + wp.quat_rotate(qi, p)
+                    log.sigma[slot] = sf
+                    log.tau[slot] = tf
+                    log.energy[slot] = HALF * ak / inv_lc * (sig[k] * sig[k] / law.d11 + wp.dot(tv, tv) / law.d22)
+    if lost > 0:
+        B.mask[b] = new_mask
+        left = B.intact[b] - lost
+        B.intact[b] = left
+        wp.atomic_add(log.totals, TOT_POINTS, lost)
+        if left == 0:
+            wp.atomic_add(log.totals, TOT_BONDS, 1)
+
+
+# ----------------------------------------------------------------------------- virtual-test helpers
+
+
+@wp.struct
+class Anchors:
+    """Springs from body points to moving world targets plus prescribed forces (virtual tests).
+
+    Force on the body at its point p (world): force0 + force_rate t + k∘(target + velocity t − p)
+    + c∘(velocity − v_p), per world axis; t = step × dt."""
+
+    body: wp.array(dtype=wp.int32)
+    point: wp.array(dtype=wp.vec3d)  # body frame [m]
+    target: wp.array(dtype=wp.vec3d)  # world, at t = 0 [m]
+    velocity: wp.array(dtype=wp.vec3d)  # of the target [m/s]
+    stiffness: wp.array(dtype=wp.vec3d)  # [N/m] per world axis
+    damping: wp.array(dtype=wp.vec3d)  # [N s/m] per world axis
+    force0: wp.array(dtype=wp.vec3d)  # [N]
+    force_rate: wp.array(dtype=wp.vec3d)  # [N/s]
+    out: wp.array(dtype=wp.vec3d)  # force applied in the last step [N]
+
+
+@wp.kernel
+def anchor_forces(bodies: Bodies, a: Anchors, step: wp.array(dtype=wp.int32), dt: wp.float64):
+    k = wp.tid()
+    i = a.body[k]
+    xi = bodies.x[i]
+    qi = bodies.q[i]
+    r = wp.quat_rotate(qi, a.point[k])
+    p = xi + r
+    vp = bodies.v[i] + wp.cross(bodies.w[i], r)
+    t = wp.float64(step[0]) * dt
+    vel = a.velocity[k]
+    f = a.force0[k] + t * a.force_rate[k] + wp.cw_mul(a.stiffness[k], a.target[k] + t * vel - p)
+    f = f + wp.cw_mul(a.damping[k], vel - vp)
+    wp.atomic_add(bodies.f, i, f)
+    wp.atomic_add(bodies.t, i, wp.cross(r, f))
+    a.out[k] = f
+
+
+@wp.kernel
+def body_drag(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), alpha: wp.float64):
+    """Mass-proportional drag −α m v, −α I ω on dynamic bodies (dynamic relaxation to a static state)."""
+    i = wp.tid()
+    if bodies.flags[i] != FLAG_DYNAMIC:
+        return
+    q = bodies.q[i]
+    m = F1 / bodies.inv_mass[i]
+    wb = wp.quat_rotate_inv(q, bodies.w[i])
+    wp.atomic_add(bodies.f, i, -(alpha * m) * bodies.v[i])
+    wp.atomic_add(bodies.t, i, -alpha * wp.quat_rotate(q, wp.cw_mul(inertia[i], wb)))

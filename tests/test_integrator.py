@@ -1,0 +1,92 @@
+"""Torque-free rigid-body rotation (SPEC §5): a lone box, no gravity, no contacts, explicit dt.
+
+The integrator (kernels/integration.py) kicks the body-frame angular momentum with the torque,
+then applies the symmetric Dullweber-Leimkuhler-McLachlan splitting x(h/2) y(h/2) z(h) y(h/2)
+x(h/2) of exact rotations about the body axes. Each sub-step is a rotation of L, so |L| and the
+world-frame L are kept to rounding; the energy error is O((|ω| dt)²) and bounded (no drift).
+All runs cover ten periods of the body-frame motion with |ω| dt ≈ 0.005.
+"""
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+
+sys.path.insert(0, os.path.dirname(__file__))
+from dem_scenes import free_body, spin  # noqa: E402
+
+DT = 0.0025  # [s]; |ω| ≈ 2.1 rad/s below, so |ω| dt ≈ 0.005
+N_PERIODS = 10
+# 1e-6 relative over ten periods (the spec's figure). Measured: energy ≤ 1.1e-7 (the bounded
+# O((|ω| dt)²) splitting error), |L| and world L ≤ 1e-11 (rounding). A first-order scheme (e.g.
+# explicit Euler on Euler's equations) drifts by ~|ω| dt per radian, 1e-2 here; a quaternion
+# update composed on the wrong side keeps E and |L| but not the world-frame L vector.
+CONSERVATION_TOL = 1e-6
+
+
+def euler_equations(inertia):
+    I1, I2, I3 = inertia
+
+    def rhs(_t, w):
+        return [(I2 - I3) / I1 * w[1] * w[2], (I3 - I1) / I2 * w[2] * w[0], (I1 - I2) / I3 * w[0] * w[1]]
+
+    return rhs
+
+
+def check_conservation(inertia, w_body, L_world):
+    energy = 0.5 * np.einsum("ij,ij->i", w_body, w_body * inertia)
+    L_norm = np.linalg.norm(L_world, axis=1)
+    assert np.abs(energy / energy[0] - 1.0).max() < CONSERVATION_TOL
+    assert np.abs(L_norm / L_norm[0] - 1.0).max() < CONSERVATION_TOL
+    assert np.abs(L_world - L_world[0]).max() / L_norm[0] < CONSERVATION_TOL
+
+
+def test_symmetric_top_precession(device):
+    """Box lx = ly ≠ lz (a flat plate, I3 > I1 = I2), ω off the symmetry axis: in the body frame
+    ω_perp turns about e3 at Ω = (I3 − I1)/I1 ω3 (counter-clockwise for Ω > 0)."""
+    w0 = np.array([0.6, 0.3, 2.0])
+    model, state, sim = free_body(device, (1.0, 1.0, 0.3), w0, DT)
+    inertia = model.inertia_host[0]
+    assert inertia[0] == pytest.approx(inertia[1], rel=1e-9) and inertia[2] > 1.5 * inertia[0]
+    I1, I3 = 0.5 * (inertia[0] + inertia[1]), inertia[2]
+    omega = (I3 - I1) / I1 * w0[2]
+    n = int(math.ceil(N_PERIODS * 2.0 * math.pi / abs(omega) / DT))
+    w_body, L_world = spin(model, state, sim, n)
+    t = np.arange(n + 1) * DT
+    angle = np.unwrap(np.arctan2(w_body[:, 1], w_body[:, 0]))
+    rate = np.polyfit(t, angle, 1)[0]
+    # 0.1 % (the spec's figure); measured 7e-6, the O((|ω| dt)²) phase error of the splitting.
+    # A missing gyroscopic term gives rate 0, a wrong sign -Ω, swapped principal axes another ratio.
+    assert rate == pytest.approx(omega, rel=1e-3)
+    # the cone angle is constant: |ω_perp| and ω3 keep their initial values (measured 1.6e-6 and
+    # 5e-8: the x/y sub-rotations exchange L2, L3 at O(dt²)); 1e-5 and 1e-6 leave a 6-20× margin
+    np.testing.assert_allclose(np.linalg.norm(w_body[:, :2], axis=1), np.linalg.norm(w0[:2]), rtol=1e-5)
+    np.testing.assert_allclose(w_body[:, 2], w0[2], rtol=1e-6)
+    check_conservation(inertia, w_body, L_world)
+
+
+def test_asymmetric_body_conserves_energy_and_momentum(device):
+    """Box with three distinct moments, ω near the axis of largest moment (stable)."""
+    w0 = np.array([0.2, 0.3, 1.5])
+    model, state, sim = free_body(device, (1.0, 1.4, 0.35), w0, DT)
+    inertia = model.inertia_host[0]
+    assert len({round(float(i) / inertia.max(), 3) for i in inertia}) == 3  # truly asymmetric
+    # period of the body-frame motion from an accurate solution of Euler's equations
+    rhs = euler_equations(inertia)
+    probe = solve_ivp(rhs, (0.0, 40.0), w0, method="DOP853", rtol=1e-12, atol=1e-14, dense_output=True)
+    tp = np.linspace(0.0, 40.0, 40001)
+    w1 = probe.sol(tp)[0]
+    up = tp[1:][(w1[:-1] < 0.0) & (w1[1:] >= 0.0)]
+    assert up.size >= 3
+    period = float(np.diff(up).mean())
+    n = int(math.ceil(N_PERIODS * period / DT))
+    w_body, L_world = spin(model, state, sim, n)
+    check_conservation(inertia, w_body, L_world)
+    # the body-frame trajectory itself follows Euler's equations: 1e-3 of |ω| after ten periods
+    # (measured 1.7e-4, the accumulated O(dt²) phase error); an inertia or sign error, or a
+    # gyroscopic term of the wrong size, puts the solution out of phase within one period.
+    t = np.arange(n + 1) * DT
+    ref = solve_ivp(rhs, (0.0, t[-1]), w0, t_eval=t, method="DOP853", rtol=1e-12, atol=1e-14).y.T
+    assert np.abs(w_body - ref).max() / np.linalg.norm(w0) < 1e-3
