@@ -21,7 +21,7 @@ class CollisionPipeline:
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     """
 
-    def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 24,
+    def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
                  history_per_body: int = 16, large_factor: float = 4.0):
         self.model = model
         dev = model.device

@@ -44,7 +44,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "contact": {
         "skin": Key((int, float), None, "m", ">= 0", "pair-list margin (default 0.2 × largest element radius)", nonneg),
         "rebuild_interval": Key(int, 20, "steps", ">= 1", "steps between pair-list rebuilds", lambda v: v >= 1),
-        "max_pairs_per_body": Key(int, 24, "", ">= 1", "pair slots per body", lambda v: v >= 1),
+        "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
         "history_per_body": Key(int, 16, "", ">= 1", "tangential-history entries per body", lambda v: v >= 1),
     },
     "materials": {
@@ -100,6 +100,21 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "spacing": Key((int, float), None, "m", "> 0", "lattice spacing (default 2.2 × largest radius)", pos),
         "base_height": Key((int, float), 0.2, "m", ">= 0", "gap between the floor and the lowest layer", nonneg),
         "speed": Key((int, float), 0.5, "m/s", ">= 0", "random initial speed scale", nonneg),
+    },
+    "output": {  # what `dpdem run` writes (dpdem_warp/runner.py); every key optional
+        "usd": Key(bool, True, "", "true | false", "write the USD timeline (timeline.usd)"),
+        "usd_interval": Key((int, float), None, "s", "> 0",
+                            "time between USD frames (default simulation.output_interval)", pos),
+        "frames_per_chunk": Key(int, 100, "", ">= 1", "USD frames per clip file", lambda v: v >= 1),
+        "snapshot_interval": Key((int, float), None, "s", "> 0",
+                                 "time between element snapshots in results.h5 (default output_interval)", pos),
+        "series_interval": Key((int, float), None, "s", "> 0",
+                               "time between energy / phase-series rows (default output_interval / 10)", pos),
+        "load_every": Key(int, 1, "steps", ">= 1", "steps between structure-load rows", lambda v: v >= 1),
+        "checkpoint_interval": Key((int, float), 600.0, "s (wall)", "> 0", "wall time between checkpoints", pos),
+        "flush_interval": Key((int, float), 2.0, "s (wall)", ">= 0", "most wall time results stay unflushed",
+                              nonneg),
+        "xdmf": Key(bool, False, "", "true | false", "write results.xdmf (ParaView) at the end"),
     },
 }
 

@@ -31,7 +31,7 @@ class Simulator:
 
     def __init__(self, model, state, dt: float | None = None, dt_factor: float = 0.1,
                  reference_speed: float | None = None, calibration_speed: float | None = None,
-                 skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 24,
+                 skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
                  history_per_body: int = 16, blend: float = 0.1,
                  phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
         self.model, self.state = model, state

@@ -40,8 +40,7 @@ from .geometry import F0, F1, HALF
 
 wp.set_module_options({"enable_backward": False})
 
-MAX_POINTS = 8  # bond points per face (the per-bond intact set is a bit mask; registers hold them all)
-vec_pts = wp.types.vector(length=MAX_POINTS, dtype=wp.float64)
+MAX_POINTS = 8  # bond points per face (the per-bond intact set is a bit mask)
 
 MODE_TENSION = 1
 MODE_SHEAR = 2
@@ -122,6 +121,27 @@ class BondDiag:
     normal: wp.array(dtype=wp.vec3d)  # per bond: bisector normal [-]
 
 
+@wp.struct
+class PointStress:
+    d: wp.vec3d  # relative displacement p_j - p_i, body-i frame [m]
+    sigma: wp.float64  # normal stress [Pa]
+    tau: wp.vec3d  # shear stress vector, body-i frame [Pa]
+
+
+@wp.func
+def point_stress(law: BondLaw, p: wp.vec3d, delta: wp.vec3d, qv: wp.vec3d, qw2: wp.float64, nb: wp.vec3d,
+                 inv_lc: wp.float64) -> PointStress:
+    """Eq. 5, 7, 8 at one point: d = δ + (R_rel − I) p, σ = D11 d·n/L_c, τ⃗ = D22 (d − (d·n) n)/L_c."""
+    out = PointStress()
+    c1 = wp.cross(qv, p)
+    d = delta + qw2 * c1 + wp.float64(2.0) * wp.cross(qv, c1)
+    dn = wp.dot(d, nb)
+    out.d = d
+    out.sigma = law.d11 * dn * inv_lc
+    out.tau = (law.d22 * inv_lc) * (d - dn * nb)
+    return out
+
+
 @wp.kernel
 def bond_forces(
     bodies: Bodies,
@@ -166,11 +186,6 @@ def bond_forces(
     f_sum = wp.vec3d(F0, F0, F0)
     t_i = wp.vec3d(F0, F0, F0)
     t_j = wp.vec3d(F0, F0, F0)
-    # kept for the failure pass
-    sig = vec_pts()
-    tx = vec_pts()
-    ty = vec_pts()
-    tz = vec_pts()
     # area-weighted sums for the linear stress field (extrapolate)
     a_sum = F0
     c_sum = wp.vec3d(F0, F0, F0)
@@ -182,12 +197,9 @@ def bond_forces(
         if (mask & (1 << k)) != 0:
             p = wp.vec3d(B.point[p0 + k])
             ak = wp.float64(B.area[p0 + k])
-            c1 = wp.cross(qv, p)
-            d = delta + qw2 * c1 + wp.float64(2.0) * wp.cross(qv, c1)
-            dn = wp.dot(d, nb)
-            dtan = d - dn * nb
-            s = law.d11 * dn * inv_lc
-            tv = (law.d22 * inv_lc) * dtan
+            ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
+            s = ps.sigma
+            tv = ps.tau
             f = ak * (s * nb + tv)
             if law.damped == 1:
                 vr = v0 + wp.cross(om, p)
@@ -195,11 +207,7 @@ def bond_forces(
                 f = f + (ak * gam) * (law.sqrt_d11 * vn * nb + law.sqrt_d22 * (vr - vn * nb))
             f_sum = f_sum + f
             t_i = t_i + wp.cross(p, f)
-            t_j = t_j + wp.cross(p + d, f)
-            sig[k] = s
-            tx[k] = tv[0]
-            ty[k] = tv[1]
-            tz[k] = tv[2]
+            t_j = t_j + wp.cross(p + ps.d, f)
             if law.extrapolate == 1:
                 a_sum += ak
                 c_sum = c_sum + ak * p
@@ -211,7 +219,7 @@ def bond_forces(
                 g = p0 + k
                 diag.sigma[g] = s
                 diag.tau[g] = wp.quat_rotate(qi, tv)
-                diag.strain[g] = wp.vec2d(dn * inv_lc, wp.length(dtan) * inv_lc)
+                diag.strain[g] = wp.vec2d(s / law.d11, wp.length(tv) / law.d22)
                 diag.force[g] = wp.quat_rotate(qi, f)
                 diag.pos[g] = xi + wp.quat_rotate(qi, p)
                 diag.energy[g] = HALF * ak / inv_lc * (s * s / law.d11 + wp.dot(tv, tv) / law.d22)
@@ -242,12 +250,15 @@ def bond_forces(
         m_t = t1 - wp.outer(t0, cen)
     new_mask = mask
     lost = int(0)
+    # second pass: the point stresses are recomputed (cheaper on a GPU than keeping them in a
+    # dynamically indexed local array, which lives in local memory)
     for k in range(npt):
         bit = 1 << k
         if (mask & bit) != 0:
-            tv = wp.vec3d(tx[k], ty[k], tz[k])
-            sf = sig[k]
-            tf = wp.length(tv)
+            p = wp.vec3d(B.point[p0 + k])
+            ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
+            sf = ps.sigma
+            tf = wp.length(ps.tau)
             if use_field:
                 e = wp.vec3d(B.extrap[p0 + k])
                 sf = s_bar + wp.dot(e, m_s)
@@ -266,7 +277,6 @@ def bond_forces(
                 B.point_state[p0 + k] = mode
                 slot = wp.atomic_add(log.count, 0, 1)
                 if slot < log.capacity:
-                    p = wp.vec3d(B.point[p0 + k])
                     ak = wp.float64(B.area[p0 + k])
                     log.step[slot] = step[0]
                     log.bond[slot] = b
@@ -275,7 +285,8 @@ def bond_forces(
                     log.pos[slot] = xi + wp.quat_rotate(qi, p)
                     log.sigma[slot] = sf
                     log.tau[slot] = tf
-                    log.energy[slot] = HALF * ak / inv_lc * (sig[k] * sig[k] / law.d11 + wp.dot(tv, tv) / law.d22)
+                    log.energy[slot] = HALF * ak / inv_lc * (ps.sigma * ps.sigma / law.d11
+                                                             + wp.dot(ps.tau, ps.tau) / law.d22)
     if lost > 0:
         B.mask[b] = new_mask
         left = B.intact[b] - lost
@@ -307,7 +318,10 @@ class Anchors:
 
 
 @wp.kernel
-def anchor_forces(bodies: Bodies, a: Anchors, step: wp.array(dtype=wp.int32), dt: wp.float64):
+def anchor_forces(bodies: Bodies, a: Anchors, step: wp.array(dtype=wp.int32), dt: wp.float64,
+                  ramp_time: wp.float64):
+    """Targets start at rest and reach their velocity over ramp_time (constant acceleration), so a
+    displacement-controlled test starts without a velocity jump: s(t) = t²/(2T) then t − T/2."""
     k = wp.tid()
     i = a.body[k]
     xi = bodies.x[i]
@@ -316,20 +330,29 @@ def anchor_forces(bodies: Bodies, a: Anchors, step: wp.array(dtype=wp.int32), dt
     p = xi + r
     vp = bodies.v[i] + wp.cross(bodies.w[i], r)
     t = wp.float64(step[0]) * dt
+    s = t
+    sdot = F1
+    if t < ramp_time:
+        s = HALF * t * t / ramp_time
+        sdot = t / ramp_time
+    else:
+        s = t - HALF * ramp_time
     vel = a.velocity[k]
-    f = a.force0[k] + t * a.force_rate[k] + wp.cw_mul(a.stiffness[k], a.target[k] + t * vel - p)
-    f = f + wp.cw_mul(a.damping[k], vel - vp)
+    f = a.force0[k] + t * a.force_rate[k] + wp.cw_mul(a.stiffness[k], a.target[k] + s * vel - p)
+    f = f + wp.cw_mul(a.damping[k], sdot * vel - vp)
     wp.atomic_add(bodies.f, i, f)
     wp.atomic_add(bodies.t, i, wp.cross(r, f))
     a.out[k] = f
 
 
 @wp.kernel
-def body_drag(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), alpha: wp.float64):
-    """Mass-proportional drag −α m v, −α I ω on dynamic bodies (dynamic relaxation to a static state)."""
+def body_drag(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), alpha_arr: wp.array(dtype=wp.float64)):
+    """Mass-proportional drag −α m v, −α I ω on dynamic bodies (dynamic relaxation to a static
+    state); α [1/s] lives in a device array so that it can change between captured blocks."""
     i = wp.tid()
     if bodies.flags[i] != FLAG_DYNAMIC:
         return
+    alpha = alpha_arr[0]
     q = bodies.q[i]
     m = F1 / bodies.inv_mass[i]
     wb = wp.quat_rotate_inv(q, bodies.w[i])

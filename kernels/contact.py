@@ -4,7 +4,8 @@ Per sub-contact (see narrow_phase): Hertz normal force with overlap-rate damping
 ``F_n = k_n δ^1.5 + C_n δ^0.5 δ̇`` (clamped ≥ 0), ``k_n = 4/3 E* sqrt(R*)``,
 ``C_n = damp · k_n^(3/5) m*^(2/5)`` where ``damp = β(e) v_cal^(-1/5)`` comes from the restitution
 mapping on the host (dpdem_warp.materials); tangential spring ``F_s* = -k_s |δ_s|^0.5 δ_s``,
-``k_s = r_sn k_n``, capped by Coulomb ``μ F_n`` (δ_s rescaled to the cap on slip).
+``k_s = r_sn k_n``, plus tangential damping ``-r_sn C_n δ^0.5 v_t`` (a deliberate addition: without it
+a sticking contact oscillates forever), capped by Coulomb ``μ F_n`` (δ_s rescaled to the cap on slip).
 
 Tangential history lives in a double-buffered pool: the pair thread reads its entries of the
 previous step (``hist_in``), keyed by feature, and writes the surviving ones to ``hist_out``.
@@ -142,6 +143,49 @@ def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blen
 
 
 @wp.func
+def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
+                     R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, blend: wp.float64) -> SubGeometry:
+    """Edge ea of A (ends a0, a1 given in B's frame) against edge eb of B, by the crossing point on
+    B's edge measured against P_A: its distance is continuous whether A's closest feature is edge
+    a itself or one of a's two faces (an edge lying over a face and crossing its boundary), so no
+    normal-cone switch is needed."""
+    out = SubGeometry()
+    out.valid = 0
+    out.weight = F0
+    out.exact_couple = 0
+    out.couple = wp.vec3d(F0, F0, F0)
+    out.key = 2 * KEY_VB + ea * KEY_VB + eb
+    ra = geom.radius[sa]
+    rb = geom.radius[sb]
+    gap = ra + rb
+    vb0 = geom.vert_start[sb]
+    evb = geom.edge_v[geom.edge_start[sb] + eb]
+    b0 = geom.vert[vb0 + evb[0]]
+    b1 = geom.vert[vb0 + evb[1]]
+    eh = edge_vs_edge(a0, a1, b0, b1)
+    if eh.valid == 0:
+        return out
+    efa = geom.edge_f[geom.edge_start[sa] + ea]
+    p = wp.quat_rotate(R_ba, eh.pb) + t_ba
+    h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
+    near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
+        h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
+    if not near_a:
+        return out
+    n_a = h.normal
+    out.delta = gap - h.sep
+    q = h.point
+    if out.delta <= F0:
+        return out
+    out.weight = edge_end_weight(a0, a1, b0, b1, blend)
+    out.rstar = wp.sqrt(ra * rb)
+    out.n = wp.quat_rotate(qa, n_a)
+    out.c = wp.quat_rotate(qa, HALF * (q + ra * n_a + p - rb * n_a)) + xa
+    out.valid = int(out.weight > F0)
+    return out
+
+
+@wp.func
 def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
                 qb: wp.quatd, blend: wp.float64) -> SubGeometry:
     """Sub-contact k of the pair (A, B): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex
@@ -202,37 +246,11 @@ def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa:
         ke = k - nva - nvb
         ea = ke / neb
         eb = ke - ea * neb
-        out.key = 2 * KEY_VB + ea * KEY_VB + eb
-        va0 = geom.vert_start[sa]
-        vb0 = geom.vert_start[sb]
         eva = geom.edge_v[geom.edge_start[sa] + ea]
+        va0 = geom.vert_start[sa]
         a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
         a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-        tt = closest_on_segment(wp.vec3d(F0, F0, F0), a0, a1)
-        if wp.length(a0 + tt * (a1 - a0)) > geom.bound[sb] - rb + gap:
-            return out
-        evb = geom.edge_v[geom.edge_start[sb] + eb]
-        b0 = geom.vert[vb0 + evb[0]]
-        b1 = geom.vert[vb0 + evb[1]]
-        eh = edge_vs_edge(a0, a1, b0, b1)
-        if eh.valid == 0:
-            return out
-        # the crossing point on B's edge against P_A: its distance is continuous whether A's
-        # closest feature is edge a itself or one of a's two faces (an edge lying over a face and
-        # crossing its boundary), so no normal-cone switch is needed
-        efa = geom.edge_f[geom.edge_start[sa] + ea]
-        p = wp.quat_rotate(R_ba, eh.pb) + t_ba
-        h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
-        out.delta = gap - h.sep
-        near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
-            h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
-        if out.delta <= F0 or not near_a:
-            return out
-        out.weight = edge_end_weight(a0, a1, b0, b1, blend)
-        out.rstar = wp.sqrt(ra * rb)
-        n_a = h.normal
-        out.n = wp.quat_rotate(qa, n_a)
-        out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
+        return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, blend)
     out.valid = int(out.weight > F0)
     return out
 
@@ -324,8 +342,10 @@ def hertz_force(law: ContactLaw, mp: int, m_eff: wp.float64, k_pair: wp.float64,
     slip = slip + (v_rel - vn * n) * law.dt
     ks = law.rsn[mp] * kn
     sl = wp.length(slip)
-    ft = -ks * wp.sqrt(sl) * slip
-    ftl = ks * sl * wp.sqrt(sl)
+    # tangential damping (not in the paper, whose sticking contacts ring forever): the normal
+    # damping law scaled by r_sn, on the tangential sliding velocity; inside the Coulomb cap
+    ft = -ks * wp.sqrt(sl) * slip - law.rsn[mp] * cn * sq * (v_rel - vn * n)
+    ftl = wp.length(ft)
     cap = law.mu[mp] * fn
     if ftl > cap:
         if cap > F0:
@@ -411,9 +431,44 @@ def contact_forces(
     stiff = F0
     overflow = int(0)
 
-    n_feat = geom.vert_count[sa] + geom.vert_count[sb] + geom.edge_count[sa] * geom.edge_count[sb]
+    nvab = geom.vert_count[sa] + geom.vert_count[sb]
+    neb = geom.edge_count[sb]
+    n_feat = nvab + geom.edge_count[sa] * neb
+    # edge pairs: the ends of A's current edge in B's frame, and whether that edge comes near P_B
+    # (computed once per edge of A, not once per pair of edges)
+    t_ab = wp.quat_rotate_inv(qb, xa - xb)
+    R_ba = wp.quat_inverse(R_ab)
+    t_ba = wp.quat_rotate_inv(qa, xb - xa)
+    va0 = geom.vert_start[sa]
+    vb0 = geom.vert_start[sb]
+    reach_a = geom.bound[sa] - geom.radius[sa] + gap
+    reach_b = geom.bound[sb] - geom.radius[sb] + gap
+    cur_ea = int(-1)
+    ea_near = bool(False)
+    a0 = wp.vec3d(F0, F0, F0)
+    a1 = wp.vec3d(F0, F0, F0)
     for k in range(n_feat):
-        g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, law.blend)
+        g = SubGeometry()
+        g.valid = 0
+        if k < nvab:
+            g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, law.blend)
+        else:
+            ea = (k - nvab) / neb
+            eb = (k - nvab) - ea * neb
+            if ea != cur_ea:
+                cur_ea = ea
+                eva = geom.edge_v[geom.edge_start[sa] + ea]
+                a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
+                a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
+                u_a = closest_on_segment(wp.vec3d(F0, F0, F0), a0, a1)
+                ea_near = wp.length(a0 + u_a * (a1 - a0)) <= reach_b
+            if ea_near:
+                evb = geom.edge_v[geom.edge_start[sb] + eb]
+                b0 = geom.vert[vb0 + evb[0]]
+                b1 = geom.vert[vb0 + evb[1]]
+                u_b = closest_on_segment(t_ab, b0, b1)
+                if wp.length(b0 + u_b * (b1 - b0) - t_ab) <= reach_a:
+                    g = edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, law.blend)
         if g.valid == 1:
             c = g.c
             v_rel = (vb + wp.cross(wb, c - xb)) - (va + wp.cross(wa, c - xa))

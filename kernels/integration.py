@@ -61,8 +61,9 @@ def integrate_bodies(
         w = wp.quat_rotate(q, wp.cw_div(L, I))
     s = x[0] + x[1] + x[2] + v[0] + v[1] + v[2] + w[0] + w[1] + w[2]
     if not wp.isfinite(s):
-        errors[ERR_NAN_BODY] = i + 1
-        errors[ERR_NAN_STEP] = step[0]
+        if errors[ERR_NAN_BODY] == 0:  # keep the first step (and a body of it) that went bad
+            errors[ERR_NAN_BODY] = i + 1
+            errors[ERR_NAN_STEP] = step[0]
     bodies.x[i] = x
     bodies.q[i] = q
     bodies.v[i] = v

@@ -1,0 +1,318 @@
+"""Broad phase (SPEC §3): the potential-pair list, its rebuild triggers, the tangential history
+across rebuilds, and the pair-slot overflow.
+
+The pair list is compared with an O(N²) brute force; rebuild triggers are observed through the
+list itself (a pair appears when a body is moved by hand into range); the history test compares
+a block held by friction on an incline across a forced rebuild that moves its pair to another
+slot against an identical run without the rebuild.
+"""
+from __future__ import annotations
+
+import math
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dpdem_warp import shapes
+from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.simulator import SimulationError, Simulator
+
+sys.path.insert(0, os.path.dirname(__file__))
+from dem_scenes import RADIUS, effective_modulus, material  # noqa: E402
+
+
+def pair_set(sim) -> set:
+    """Unordered pairs {(i, j), i < j} of the current list; asserts each appears once."""
+    c = sim.collision
+    count, other = c.pairs.count.numpy(), c.pairs.other.numpy()
+    pairs = []
+    for i in np.flatnonzero(count):
+        pairs += [(min(i, int(j)), max(i, int(j))) for j in other[i * c.M: i * c.M + count[i]]]
+    assert len(pairs) == len(set(pairs)), "a pair is listed twice"
+    return set(pairs)
+
+
+def slot_of(sim, i, j) -> int:
+    """The slot holding pair (i, j), -1 if none."""
+    c = sim.collision
+    count, other = c.pairs.count.numpy(), c.pairs.other.numpy()
+    for a, b in ((i, j), (j, i)):
+        for s in range(a * c.M, a * c.M + count[a]):
+            if other[s] == b:
+                return s
+    return -1
+
+
+# ----------------------------------------------------------------------------- the list itself
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    """300 small bodies (hulls and boxes of 0.15-0.6 m, random orientations, 10 % fixed) in a
+    5 × 5 × 3 m region, and one fixed slab 30 × 30 × 0.6 m tilted by 20°, cutting through the
+    region: its bounding sphere (r ≈ 21 m) holds every body, its box only those near its faces."""
+    rng = np.random.default_rng(7)
+    b = ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    m = b.add_material(material(restitution=1.0))
+    pool = [shapes.box(rng.uniform(0.15, 0.6, 3), 0.02, name=f"box{k}") for k in range(4)]
+    for k in range(4):
+        p = rng.normal(size=(10, 3))
+        pool.append(shapes.convex_hull(0.3 * p / np.linalg.norm(p, axis=1)[:, None], 0.02, name=f"hull{k}"))
+    slab_rot = Rotation.from_rotvec(np.radians(20.0) * np.array([0.6, 0.8, 0.0]))
+    slab = b.add_body(shapes.box((30.0, 30.0, 0.6), 0.05, name="slab"), m, position=(0.0, 0.0, 0.0),
+                      orientation=slab_rot.as_quat(), kind="fixed", name="slab")
+    n = 300
+    pos = rng.uniform([-2.5, -2.5, -1.5], [2.5, 2.5, 1.5], size=(n, 3))
+    kinds = np.where(rng.random(n) < 0.1, "fixed", "dynamic")
+    for k in range(n):
+        b.add_body(pool[rng.integers(len(pool))], m, position=pos[k],
+                   orientation=Rotation.random(random_state=rng).as_quat(), kind=str(kinds[k]))
+    model, state = b.finalize("cpu")
+    sim = Simulator(model, state, reference_speed=1.0)
+    return sim, slab
+
+
+def brute_force_pairs(sim, large: int) -> set:
+    """Every pair with at least one dynamic body whose bounding spheres come within the skin; for
+    the large body, every body whose bounding sphere comes within the skin of its dilated
+    oriented box (the box around P in its body frame, grown by its radius)."""
+    model, c = sim.model, sim.collision
+    x, q = sim.state.x.numpy(), sim.state.q.numpy()
+    bound, dyn, skin = model.bounds, model.body_kind == 0, sim.skin
+    n = model.n_bodies
+    dist = np.linalg.norm(x[:, None, :] - x[None, :, :], axis=2)
+    near = dist < bound[:, None] + bound[None, :] + skin
+    shape = model.shapes[int(model.body_shape_host[large])]
+    v = np.asarray(shape.vertices)
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    p = Rotation.from_quat(q[large]).inv().apply(x - x[large]) - 0.5 * (lo + hi)
+    box_dist = np.linalg.norm(np.maximum(np.abs(p) - 0.5 * (hi - lo), 0.0), axis=1)
+    near[large, :] = near[:, large] = box_dist < bound + shape.radius + skin
+    static = np.triu(near & ~(dyn[:, None] | dyn[None, :]), 1)  # two non-dynamic bodies: never listed
+    i, j = np.nonzero(np.triu(near, 1) & ~static)
+    assert n == len(x)
+    return set(zip(i.tolist(), j.tolist())), int(static.sum())
+
+
+def test_pair_list_matches_brute_force(cloud):
+    """The list is exactly the brute-force set: nothing missed (a missed pair is a missed contact)
+    and nothing spurious (a sphere test on the slab, or a world-axes box of the tilted slab, would
+    list every body here; pairs of two fixed bodies must be left out)."""
+    sim, slab = cloud
+    (expected, n_static), listed = brute_force_pairs(sim, slab), pair_set(sim)
+    with_slab = {p for p in expected if slab in p}
+    print(f"{len(expected)} pairs ({len(with_slab)} with the slab, of {sim.model.n_bodies - 1} bodies inside its "
+          f"bounding sphere); {n_static} fixed-fixed pairs in range left out")
+    assert n_static > 0  # the rule is exercised
+    assert 10 < len(with_slab) < 0.5 * sim.model.n_bodies  # the box test discriminates here
+    assert len(expected) > 300  # dense enough to fill several slots per body
+    assert listed - expected == set(), f"spurious pairs {sorted(listed - expected)[:10]}"
+    assert expected - listed == set(), f"missed pairs {sorted(expected - listed)[:10]}"
+
+
+def test_large_body_is_not_hashed(cloud):
+    """The slab is classified large and kept out of the grid's cell size (cell = 2 × the largest
+    small bounding radius + skin, ~1 m; the slab's 21 m would make one cell of the whole cloud)."""
+    sim, slab = cloud
+    c, bounds = sim.collision, sim.model.bounds
+    assert list(c.large_ids_host) == [slab]
+    small = np.delete(bounds, slab)
+    assert c.cell == pytest.approx(2.0 * small.max() + sim.skin, rel=1e-12)
+    assert c.cell < 0.1 * bounds[slab]
+
+
+# ----------------------------------------------------------------------------- rebuild triggers
+
+
+def row_of_cubes(skin, interval, gap_beyond_skin):
+    """Two 0.4 m cubes at rest (no gravity): bounding spheres `skin + gap_beyond_skin` apart, so
+    they are not listed; positions stay fixed while stepping (no forces)."""
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(material(restitution=1.0))
+    cube = shapes.box((0.4, 0.4, 0.4), 0.02, name="cube")
+    reach = 2.0 * cube.bounding_radius + skin + gap_beyond_skin
+    b.add_body(cube, m, position=(0.0, 0.0, 0.0))
+    b.add_body(cube, m, position=(reach, 0.0, 0.0))
+    b.add_body(cube, m, position=(0.0, 5.0, 0.0))  # a bystander, so the median radius is a cube's
+    model, state = b.finalize("cpu")
+    return Simulator(model, state, reference_speed=1.0, skin=skin, rebuild_interval=interval)
+
+
+def nudge(sim, body, dx):
+    x = sim.state.x.numpy().copy()
+    x[body, 0] += dx
+    sim.state.x.assign(x)
+
+
+SKIN = 0.1
+
+
+def test_rebuild_after_interval():
+    """A move of 0.4 skin (below the half-skin trigger) brings body 1 into range; the list picks
+    it up on the rebuild_interval-th step after the last rebuild, not before."""
+    interval = 10
+    sim = row_of_cubes(SKIN, interval, 0.2 * SKIN)
+    assert pair_set(sim) == set()
+    nudge(sim, 1, -0.4 * SKIN)  # now 0.2 skin inside the listing range
+    for k in range(interval - 1):
+        sim.step()
+        assert pair_set(sim) == set(), f"list rebuilt early, at step {k + 1}"
+    sim.step()
+    assert pair_set(sim) == {(0, 1)}
+    sim.check()
+
+
+def test_rebuild_sooner_when_a_body_moved_half_the_skin():
+    """With a long interval: a move of 0.4 skin into range is not picked up on the next step (below
+    the trigger), a further 0.2 skin (0.6 since the last rebuild) is, on the very next step; and a
+    move of 0.6 skin out of range drops the pair on the next step."""
+    sim = row_of_cubes(SKIN, 1000, 0.2 * SKIN)
+    nudge(sim, 1, -0.4 * SKIN)  # 0.2 skin inside the listing range, moved 0.4 skin: no trigger
+    sim.step()
+    assert pair_set(sim) == set()
+    nudge(sim, 1, -0.2 * SKIN)  # 0.6 skin since the last rebuild: trigger
+    sim.step()
+    assert pair_set(sim) == {(0, 1)}
+    nudge(sim, 1, 0.6 * SKIN)  # 0.2 skin beyond the range again
+    sim.step()
+    assert pair_set(sim) == set()
+    sim.check()
+
+
+# ----------------------------------------------------------------------------- history
+
+
+THETA = 12.0  # [deg] incline; tan 12° = 0.21 < μ = 0.5: the block sticks, held by the tangential springs
+MU = 0.5
+
+
+def block_on_incline():
+    """A 1 × 1 × 0.5 m block sticking on a fixed incline (8 × 3 × 1 m box tilted by THETA), plus a
+    fixed 0.3 m cube 3 m away ('helper') that will be moved next to the block (never touching).
+    The plane's bounding radius (4.3 m) is > 4 × the median (block, cube), so it is a large body
+    and the block owns the (block, plane) pair; once the helper is listed by the block (a hashed
+    partner, found before the large bodies) that pair moves from the block's slot 0 to slot 1."""
+    rot = Rotation.from_euler("y", math.radians(THETA))
+    R = rot.as_matrix()
+    b = ModelBuilder(gravity=(0.0, 0.0, -9.81))
+    m = b.add_material(material(restitution=0.5, friction=MU))
+    plane = shapes.box((8.0, 3.0, 1.0), RADIUS, name="plane")
+    block = shapes.box((1.0, 1.0, 0.5), RADIUS, name="block")
+    helper = shapes.box((0.3, 0.3, 0.3), RADIUS, name="helper")
+    b.add_body(plane, m, position=R @ np.array([0.0, 0.0, -0.5]), orientation=rot.as_quat(), kind="fixed", name="plane")
+    kn = 4.0 / 3.0 * effective_modulus() * math.sqrt(RADIUS)
+    delta = (900.0 * block.volume * 9.81 * math.cos(math.radians(THETA)) / 4.0 / kn) ** (2.0 / 3.0)
+    b.add_body(block, m, position=R @ np.array([0.0, 0.0, 0.25 - delta]), orientation=rot.as_quat(), name="block")
+    b.add_body(helper, m, position=R @ np.array([0.0, 0.0, 3.5]), orientation=rot.as_quat(), kind="fixed",
+               name="helper")
+    model, state = b.finalize("cpu")
+    return Simulator(model, state, dt_factor=0.2, reference_speed=1.0)
+
+
+def pair_history(sim, slot):
+    """(keys, slips) of a pair slot in the history buffer the last contact pass wrote."""
+    h = sim.collision.hist[sim.collision.parity]
+    start, count = int(h.start.numpy()[slot]), int(h.count.numpy()[slot])
+    keys, slips = h.key.numpy()[start:start + count], h.slip.numpy()[start:start + count]
+    order = np.argsort(keys)
+    return keys[order].copy(), slips[order].copy()
+
+
+def test_tangential_history_survives_rebuild():
+    """Settle the block (it sticks), then move the helper next to it and force a rebuild: the pair
+    changes slot, keeps its four sub-contacts' slip vectors, and the run continues exactly as an
+    identical run without the rebuild. Dropping the history instead (control) makes the block
+    slip by a visible amount, so the comparison can tell."""
+    n_settle, n_after = 2000, 100  # the block is at rest after ~2000 steps (|v| ~ 1e-4 m/s)
+    runs = {}
+    for case in ("reference", "rebuild", "history dropped"):
+        sim = block_on_incline()
+        block, plane, helper = 1, 0, 2
+        assert list(sim.collision.large_ids_host) == [plane]
+        for _ in range(n_settle):
+            sim.step()
+        slot = slot_of(sim, block, plane)
+        keys, slips = pair_history(sim, slot)
+        v_rest = np.linalg.norm(sim.state.v.numpy()[block])
+        if case != "reference":
+            # helper to 0.1 skin beyond the block's bounding sphere... inside the listing range
+            x = sim.state.x.numpy().copy()
+            bb = sim.model.bounds
+            up = Rotation.from_euler("y", math.radians(THETA)).apply([0.0, 0.0, 1.0])
+            x[helper] = x[block] + up * (bb[block] + bb[helper] + 0.5 * sim.skin)
+            sim.state.x.assign(x)
+            sim.collision.rebuild(sim.state, sim.bodies)
+            new_slot = slot_of(sim, block, plane)
+            assert slot_of(sim, block, helper) >= 0 and new_slot != slot, "the rebuild did not move the pair's slot"
+            h = sim.collision.hist[sim.collision.parity]
+            if case == "history dropped":
+                cnt = h.count.numpy().copy()
+                cnt[new_slot] = 0
+                h.count.assign(cnt)
+            else:
+                k2, s2 = pair_history(sim, new_slot)
+                np.testing.assert_array_equal(k2, keys)
+                np.testing.assert_array_equal(s2, slips)
+        for _ in range(n_after):
+            sim.step()
+        sim.check()
+        s = sim.state.numpy()
+        k_end, s_end = pair_history(sim, slot_of(sim, block, plane))
+        runs[case] = dict(keys=keys, slips=slips, x=s["x"][block], k_end=k_end, s_end=s_end, v_rest=v_rest)
+    ref, reb, drop = runs["reference"], runs["rebuild"], runs["history dropped"]
+    # the block is held by friction: four vertex sub-contacts, slips of ~(m g sin θ / 4 / k_s)^(2/3)
+    assert len(ref["keys"]) == 4
+    slip_len = np.linalg.norm(ref["slips"], axis=1)
+    print(f"at the rebuild: |v| = {ref['v_rest']:.1e} m/s, slip {slip_len.min():.3e} .. {slip_len.max():.3e} m")
+    assert ref["v_rest"] < 1e-3  # resting (it slid ~1 mm at ~0.03 m/s before the springs held)
+    assert slip_len.min() > 1e-4
+    # identical continuation: only the slot moved, so every number is the same to round-off
+    np.testing.assert_array_equal(reb["k_end"], ref["k_end"])
+    np.testing.assert_allclose(reb["s_end"], ref["s_end"], rtol=0.0, atol=1e-12 * slip_len.max())
+    np.testing.assert_allclose(reb["x"], ref["x"], rtol=0.0, atol=1e-12)
+    # with the history dropped the springs restart from zero and the block slides again, by about
+    # one slip length (~1 mm) before they hold it: ~1e9 × the tolerance above
+    drift = np.linalg.norm(drop["x"] - ref["x"])
+    print(f"block displacement vs reference: rebuild {np.linalg.norm(reb['x'] - ref['x']):.1e} m, "
+          f"history dropped {drift:.1e} m")
+    assert drift > 1e-5
+
+
+# ----------------------------------------------------------------------------- overflow
+
+
+def star_of_cubes(spread):
+    """Body 0 and five cubes around it at ±x, ±y, +z, bounding spheres `spread` apart (no contact
+    for spread > 0)."""
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(material(restitution=1.0))
+    cube = shapes.box((0.4, 0.4, 0.4), 0.02, name="cube")
+    d = 2.0 * cube.bounding_radius + spread
+    for p in [(0, 0, 0), (d, 0, 0), (-d, 0, 0), (0, d, 0), (0, -d, 0), (0, 0, d)]:
+        b.add_body(cube, m, position=p)
+    return b.finalize("cpu")
+
+
+def test_pair_overflow_at_construction():
+    """Five partners for three slots: the Simulator refuses at once, naming the setting."""
+    model, state = star_of_cubes(0.05 * SKIN)
+    with pytest.raises(SimulationError, match=r"max_pairs_per_body=3") as err:
+        Simulator(model, state, reference_speed=1.0, skin=SKIN, max_pairs_per_body=3)
+    assert "5 potential partners" in str(err.value)
+
+
+def test_pair_overflow_during_run():
+    """The bodies start 3 m apart (no partners) and are moved together by hand: the
+    rebuild triggered by the move overflows, and run() raises instead of truncating the list."""
+    model, state = star_of_cubes(3.0)
+    sim = Simulator(model, state, reference_speed=1.0, skin=SKIN, max_pairs_per_body=3, rebuild_interval=1000)
+    sim.run(5)
+    x = sim.state.x.numpy().copy()
+    arm = x[1:] - x[0]
+    x[1:] = x[0] + arm * ((2.0 * model.bounds[0] + 0.05 * SKIN) / np.linalg.norm(arm, axis=1))[:, None]
+    sim.state.x.assign(x)
+    with pytest.raises(SimulationError, match=r"max_pairs_per_body=3"):
+        sim.run(5)
