@@ -36,7 +36,7 @@ def build(n: int, device: str, seed: int = 0):
     ice = b.add_material(Material("ice", 917.0, 1e8, 0.3, friction=0.3, restitution=0.3))
     kinds = [shapes.box((0.1, 0.1, 0.1), 0.01), shapes.regular_prism(6, 0.06, 0.08, 0.01),
              shapes.convex_hull(np.random.default_rng(3).normal(0, 0.03, (10, 3)), 0.006)]
-    spacing = 0.18
+    spacing = 2.02 * max(k.bounding_radius for k in kinds)  # bounding spheres just apart: dense from the start
     layers = max(1, round((n / 1e4) ** (1 / 3) * 4))  # deeper piles for larger sizes
     per_layer = math.ceil(n / layers)
     side = math.ceil(math.sqrt(per_layer)) * spacing + 0.2
@@ -106,7 +106,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e3, 1e4])
     ap.add_argument("--block", type=int, default=50, help="steps per captured graph")
-    ap.add_argument("--warmup", type=int, default=400)
+    ap.add_argument("--warmup", type=int, default=2000)
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default="bench_pour.json")
     args = ap.parse_args()

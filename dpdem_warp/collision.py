@@ -129,13 +129,15 @@ class CollisionPipeline:
         wp.copy(self.q_ref, state.q)
         self.steps_since.zero_()
 
-    def update_pairs(self, state, bodies) -> None:
-        """Rebuild if the interval elapsed or a body moved more than skin/2 (device-side decision)."""
+    def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
+        """Flag a rebuild (device-side) when the interval elapsed or a body moved more than skin/2,
+        and rebuild right away when conditional_rebuild (else the caller rebuilds on the flag)."""
         dev = self.model.device
         wp.launch(bp.rebuild_due, 1, [self.steps_since, self.interval, self.cond], device=dev)
         wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, self.x_ref, state.q, self.q_ref, self.large_bound,
                                                           0.5 * self.skin, self.cond], device=dev)
-        wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
+        if conditional_rebuild:
+            wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers."""

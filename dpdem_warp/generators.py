@@ -15,18 +15,16 @@ def pour(builder, shapes: list, material: int, count: int, inner_size, spacing: 
     a = spacing or 2.2 * r_max
     lx, ly, _ = inner_size
     nx, ny = max(1, int((lx - 2 * r_max) // a) + 1), max(1, int((ly - 2 * r_max) // a) + 1)
-    ids = []
-    for k in range(count):
-        iz, rem = divmod(k, nx * ny)
-        iy, ix = divmod(rem, nx)
-        c = np.array([(ix - 0.5 * (nx - 1)) * a, (iy - 0.5 * (ny - 1)) * a, base_height + r_max + iz * a])
-        c[:2] += rng.uniform(-0.05, 0.05, 2) * a
-        s = shapes[rng.integers(len(shapes))]
-        q = Rotation.random(random_state=rng).as_quat()
-        v = rng.normal(0.0, speed / np.sqrt(3), 3)
-        w = rng.normal(0.0, speed / r_max / np.sqrt(3), 3)
-        # place the COM at c: the shape's frame goes where its COM lands at c
-        r = Rotation.from_quat(q).as_matrix()
-        ids.append(builder.add_body(s, material, position=c - r @ s.com, orientation=q, velocity=v,
-                                    angular_velocity=w, name=f"grain_{k}"))
-    return ids
+    k = np.arange(count)
+    iz, rem = np.divmod(k, nx * ny)
+    iy, ix = np.divmod(rem, nx)
+    c = np.stack([(ix - 0.5 * (nx - 1)) * a, (iy - 0.5 * (ny - 1)) * a, base_height + r_max + iz * a], axis=1)
+    c[:, :2] += rng.uniform(-0.05, 0.05, (count, 2)) * a
+    which = rng.integers(len(shapes), size=count)
+    rot = Rotation.random(count, random_state=rng)
+    v = rng.normal(0.0, speed / np.sqrt(3), (count, 3))
+    w = rng.normal(0.0, speed / r_max / np.sqrt(3), (count, 3))
+    # the shape's frame goes where its COM lands at c
+    coms = np.array([s.com for s in shapes])[which]
+    return list(builder.add_bodies(shapes, c - rot.apply(coms), material, orientation=rot.as_quat(),
+                                   shape_index=which, velocities=v, angular_velocities=w, name_prefix="grain"))

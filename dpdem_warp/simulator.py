@@ -59,7 +59,14 @@ class Simulator:
         self.steps_done = 0
         self.use_graph = wp.get_device(self.device).is_cuda if use_graph is None else use_graph
         self.block_steps = max(2, 2 * (int(block_steps) // 2))  # even: the history buffers swap each step
+        if self.use_graph:
+            # CUDA graphs: the pair-list rebuild cannot sit in a conditional node (HashGrid.build),
+            # so a block holds at most one rebuild interval of steps and the rebuild, when the
+            # device flagged it (interval elapsed or a body moved > skin/2), runs between blocks
+            self.block_steps = max(2, 2 * (min(self.block_steps, self.collision.interval) // 2))
         self._graph = None
+        self._graph_rebuild = None
+        self._rebuild_pending = False
         self.collision.rebuild(state, self.bodies)
         self.check()
 
@@ -67,11 +74,11 @@ class Simulator:
     def time(self) -> float:
         return self.steps_done * self.dt
 
-    def _launch_step(self) -> None:
+    def _launch_step(self, conditional_rebuild: bool = True) -> None:
         s = self.state
         s.f.zero_()
         s.t.zero_()
-        self.collision.update_pairs(s, self.bodies)
+        self.collision.update_pairs(s, self.bodies, conditional_rebuild)
         self.collision.contact(self.bodies, self.law)
         for p in self.phases:
             p.apply(self)
@@ -88,11 +95,24 @@ class Simulator:
     def _run_block(self) -> None:
         if self.use_graph:
             if self._graph is None:
+                try:
+                    with wp.ScopedCapture(device=self.device) as cap:
+                        self.collision.rebuild(self.state, self.bodies)
+                    self._graph_rebuild = cap.graph
+                except RuntimeError:  # not capturable on this driver: launch the rebuild directly
+                    self._graph_rebuild = None
                 with wp.ScopedCapture(device=self.device) as cap:
                     for _ in range(self.block_steps):
-                        self._launch_step()
+                        self._launch_step(conditional_rebuild=False)
                 self._graph = cap.graph
+            if self._rebuild_pending:
+                if self._graph_rebuild is not None:
+                    wp.capture_launch(self._graph_rebuild)
+                else:
+                    self.collision.rebuild(self.state, self.bodies)
+                self.collision.n_rebuilds += 1
             wp.capture_launch(self._graph)
+            self._rebuild_pending = bool(self.collision.cond.numpy()[0])
         else:
             for _ in range(self.block_steps):
                 self._launch_step()

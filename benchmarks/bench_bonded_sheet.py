@@ -1,0 +1,211 @@
+"""Bonded-sheet throughput: element-steps/s and bond-point-steps/s of the full step (contacts,
+bonds with tension + shear failure, damping and the breakage log, integration), with a per-phase
+split and two baselines measured in the same run:
+  * the bond phase alone (its kernel launched back to back, no contacts, no integration);
+  * the same sheet with elements and bonds stored in RANDOM order instead of Morton order.
+
+Scene: a level-ice hex sheet (1 m cells, 0.5 m thick, r = 2 cm, E = 5 GPa, σ_t = 0.6 MPa,
+`moment` placement, ζ = 0.1), no gravity, all bodies given small random velocities (so damping
+and contact see motion); a fraction of the bonds (default 5%) is broken before the run, so that
+those pairs go through the contact kernel ("contacts of broken pieces switched on").
+
+    python benchmarks/bench_bonded_sheet.py                      # 1e4 on the CPU
+    python benchmarks/bench_bonded_sheet.py 1e4 1e5 1e6 --device cuda:0 --json out.json
+
+Steps are run in blocks captured as graphs (Simulator.run with use_graph; on the CPU the
+experimental CPU graphs are used too, --no-graph to switch off), the breakage log is drained
+after every block (its cost is in the timing).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+from dpdem_warp.bonds import BondMaterial, BondSet
+from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.ice_sheet import add_sheet
+from dpdem_warp.kernels.integration import advance_step, integrate_bodies
+from dpdem_warp.materials import Material
+from dpdem_warp.sheet import hex_sheet, square_sheet
+from dpdem_warp.simulator import Simulator
+
+
+def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0):
+    t0 = time.perf_counter()
+    side = math.sqrt(n)
+    if mesh == "hex":
+        tess = hex_sheet(side, side * math.sqrt(3.0) / 2.0, 0.5, 1.0, z_bottom=-0.25)
+    else:
+        tess = square_sheet(side, side, 0.5, 1.0, z_bottom=-0.25)
+    t_tess = time.perf_counter() - t0
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(Material("ice", 900.0, 5e9, 0.3, friction=0.3, restitution=0.5))
+    t0 = time.perf_counter()
+    els = add_sheet(b, tess, 0.02, m, spatial_order=(order == "morton"),
+                    cell_order=None if order == "morton" else np.random.default_rng(seed).permutation(len(tess.cells)))
+    t_el = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    mat = BondMaterial(young=5e9, poisson=0.3, sigma_t=0.6e6, cohesion=0.6e6, friction_angle_deg=30.0,
+                       damping_ratio=0.1)
+    bonds = BondSet.from_sheet(b, tess, els.body_ids, mat, placement)
+    t_b = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    model, state = b.finalize(device)
+    phase = bonds.finalize(model)
+    rng = np.random.default_rng(seed + 1)
+    if broken > 0:
+        gone = rng.random(bonds.n_bonds) < broken
+        mask = phase.arrays.mask.numpy()
+        mask[: bonds.n_bonds][gone] = 0
+        intact = phase.arrays.intact.numpy()
+        intact[: bonds.n_bonds][gone] = 0
+        phase.arrays.mask.assign(mask)
+        phase.arrays.intact.assign(intact)
+    state.v.assign(rng.normal(0.0, 1e-3, (model.n_bodies, 3)))
+    t_fin = time.perf_counter() - t0
+    return dict(model=model, state=state, phase=phase, bonds=bonds,
+                build_s=dict(tessellation=t_tess, elements=t_el, bonds=t_b, finalize=t_fin))
+
+
+def timed(fn, n_rep: int, device) -> float:
+    wp.synchronize_device(device)
+    t0 = time.perf_counter()
+    for _ in range(n_rep):
+        fn()
+    wp.synchronize_device(device)
+    return (time.perf_counter() - t0) / n_rep
+
+
+def graph_of(fn, steps: int, device):
+    """Capture `steps` calls of fn in one graph; returns a replay function."""
+    with wp.ScopedCapture(device=device) as cap:
+        for _ in range(steps):
+            fn()
+    g = cap.graph
+    return lambda: wp.capture_launch(g)
+
+
+def bench_one(n: int, args, order: str) -> dict:
+    s = build(n, args.device, args.mesh, order, args.placement, args.broken)
+    model, state, phase = s["model"], s["state"], s["phase"]
+    sim = Simulator(model, state, dt_factor=0.5, phases=[phase], use_graph=args.graph, block_steps=args.block,
+                    max_pairs_per_body=args.max_pairs)
+    dev = sim.device
+    n_el, n_pts = model.n_bodies, phase.n_points
+    # warm-up (compile, first graph capture)
+    sim.run(args.block, callback=phase.drain, every=args.block)
+    blocks = max(1, int(math.ceil(args.steps / args.block)))
+    wp.synchronize_device(dev)
+    t0 = time.perf_counter()
+    for _ in range(blocks):
+        sim.run(args.block)
+        phase.drain()
+    wp.synchronize_device(dev)
+    t_step = (time.perf_counter() - t0) / (blocks * args.block)
+    out = dict(order=order, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,
+               pre_broken_bonds=int(phase.n_bonds - (phase.arrays.intact.numpy()[: phase.n_bonds] > 0).sum()),
+               dt=sim.dt, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
+               build_s=s["build_s"], broken_during_run=phase.broken_counts())
+    if args.split:
+        reps = max(1, blocks)
+        k = args.block
+
+        def run_phase(fn):
+            if args.graph:
+                rep = graph_of(fn, k, dev)
+                return timed(rep, reps, dev) / k
+            return timed(lambda: [fn() for _ in range(k)], reps, dev) / k
+
+        bodies = sim.bodies
+        split = {}
+        split["zero_forces"] = run_phase(lambda: (state.f.zero_(), state.t.zero_()))
+        split["broad_phase_check"] = run_phase(lambda: sim.collision.update_pairs(state, bodies, conditional_rebuild=False))
+        split["contact"] = run_phase(lambda: sim.collision.contact(bodies, sim.law))
+        split["bonds"] = run_phase(lambda: phase.apply(sim))
+
+        def integrate():
+            wp.launch(integrate_bodies, n_el, [bodies, model.inertia, sim.gravity, sim.dt, sim.step_counter,
+                                               sim.collision.errors], device=dev)
+            wp.launch(advance_step, 1, [sim.step_counter], device=dev)
+
+        split["integrate"] = run_phase(integrate)
+        split["rebuild_pairs"] = timed(lambda: sim.collision.rebuild(state, bodies), 3, dev)
+        out["split_s"] = split
+        out["bond_phase_alone"] = dict(step_s=split["bonds"], element_steps_per_s=n_el / split["bonds"],
+                                       bond_point_steps_per_s=n_pts / split["bonds"])
+    sim.check()
+    phase.check()
+    return out
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("sizes", nargs="*", type=float, default=[1e4], help="element counts (default 1e4)")
+    p.add_argument("--device", default=None, help="warp device (default: cuda:0 if present, else cpu)")
+    p.add_argument("--mesh", default="hex", choices=["hex", "square"])
+    p.add_argument("--placement", default="moment", choices=["moment", "corners"])
+    p.add_argument("--steps", type=int, default=None, help="timed steps (default 200 CPU, 2000 CUDA)")
+    p.add_argument("--block", type=int, default=50, help="steps per captured block (even)")
+    p.add_argument("--broken", type=float, default=0.05, help="fraction of bonds broken before the run")
+    p.add_argument("--max-pairs", type=int, default=16, help="Simulator max_pairs_per_body (default 16; a sheet at "
+                   "rest needs 4, the contact kernel runs one thread per slot)")
+    p.add_argument("--no-graph", dest="graph", action="store_false")
+    p.add_argument("--no-random", dest="random", action="store_false", help="skip the random-order baseline")
+    p.add_argument("--random-max", type=float, default=1e7, help="largest size that also runs the random-order baseline")
+    p.add_argument("--no-split", dest="split", action="store_false", help="skip the per-phase split")
+    p.add_argument("--json", default="bench_bonded_sheet.json")
+    args = p.parse_args(argv)
+    wp.init()
+    args.device = args.device or ("cuda:0" if wp.get_cuda_device_count() else "cpu")
+    cuda = wp.get_device(args.device).is_cuda
+    args.steps = args.steps or (2000 if cuda else 200)
+    dev = wp.get_device(args.device)
+    results = []
+    for n in args.sizes:
+        for order in (["morton", "random"] if args.random and n <= args.random_max else ["morton"]):
+            r = bench_one(int(n), args, order)
+            results.append(r)
+            print(f"{order:7s} N={r['elements']:>9d} bonds={r['bonds']:>9d} pts={r['bond_points']:>9d} "
+                  f"step={r['step_s'] * 1e3:9.4f} ms  {r['element_steps_per_s']:.3e} el-steps/s  "
+                  f"{r['bond_point_steps_per_s']:.3e} pt-steps/s", flush=True)
+    print()
+    hdr = f"{'order':7s} {'elements':>9s} {'step [ms]':>10s} {'el-steps/s':>11s} {'pt-steps/s':>11s} " \
+          f"{'bonds-only el/s':>15s} " + " ".join(f"{k:>10s}" for k in
+                                                  ("zero", "pairchk", "contact", "bonds", "integr", "rebuild*"))
+    print(hdr)
+    for r in results:
+        sp = r.get("split_s", {})
+        line = (f"{r['order']:7s} {r['elements']:>9d} {r['step_s'] * 1e3:10.4f} {r['element_steps_per_s']:11.3e} "
+                f"{r['bond_point_steps_per_s']:11.3e} "
+                f"{r.get('bond_phase_alone', {}).get('element_steps_per_s', float('nan')):15.3e} ")
+        line += " ".join(f"{sp.get(k, float('nan')) * 1e3:10.4f}" for k in
+                         ("zero_forces", "broad_phase_check", "contact", "bonds", "integrate", "rebuild_pairs"))
+        print(line)
+    print("phase columns: ms per step (rebuild*: one pair-list rebuild, done every 20 steps or on a skin trigger)")
+    for n in args.sizes:
+        rs = {r["order"]: r for r in results if r["elements"] and abs(r["elements"] - n) < 0.05 * n}
+        if "random" in rs and "morton" in rs:
+            print(f"N≈{int(n)}: Morton order is {rs['random']['step_s'] / rs['morton']['step_s']:.2f}× faster "
+                  f"than random order (full step)")
+    out = dict(device=dict(name=dev.name, alias=dev.alias, is_cuda=cuda, warp=wp.__version__,
+                           host=platform.node(), python=sys.version.split()[0]),
+               settings=dict(mesh=args.mesh, placement=args.placement, steps=args.steps, block=args.block,
+                             max_pairs_per_body=args.max_pairs,
+                             graph=args.graph, pre_broken_fraction=args.broken, cell=1.0, thickness=0.5,
+                             radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
+               results=results)
+    with open(args.json, "w") as fh:
+        json.dump(out, fh, indent=1)
+    print(f"wrote {args.json}")
+    return out
+
+
+if __name__ == "__main__":
+    main()
