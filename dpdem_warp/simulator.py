@@ -154,7 +154,8 @@ class Simulator:
 
     def checkpoint_scalars(self) -> dict:
         """Host-side counters a restart needs."""
-        return {"steps_done": self.steps_done, "parity": self.collision.parity, "dt": self.dt}
+        return {"steps_done": self.steps_done, "parity": self.collision.parity, "dt": self.dt,
+                "rebuild_pending": int(self._rebuild_pending)}
 
     def restore(self, arrays: dict, scalars: dict) -> None:
         """Load a checkpoint written from checkpoint_arrays()/checkpoint_scalars()."""
@@ -170,6 +171,8 @@ class Simulator:
             dst.assign(src)
         self.steps_done = int(scalars["steps_done"])
         self.collision.parity = int(scalars["parity"])
+        # CUDA graphs run the pair-list rebuild between blocks when the last block flagged one
+        self._rebuild_pending = bool(scalars.get("rebuild_pending", True))
         self._graph = None
 
     def check(self) -> None:
