@@ -192,3 +192,6 @@ class Simulator:
         if e[kc.ERR_POOL_OVERFLOW]:
             raise SimulationError("tangential-history pool overflow: raise history_per_body "
                                   f"(now {self.collision.hist[0].key.shape[0] // max(1, self.model.n_bodies)})")
+        for p in self.phases:  # e.g. a full breakage log, even when nobody drains it
+            if hasattr(p, "check"):
+                p.check(self)

@@ -576,13 +576,15 @@ def test_stable_time_step_includes_bonds(device):
 
 
 def test_breakage_log_overflow_raises(device):
-    """Eight points fail in one block but the log holds two: drain raises naming log_capacity."""
+    """Eight points fail in one block but the log holds two: the run itself stops after the block
+    (Simulator.check asks every phase), and check / drain raise naming log_capacity."""
     n = 3
     mat = bond_material(cohesion=5 * SIGMA_T)
     s = row(n, mat, kinds=kinds_for(n, fixed=[0], kinematic=[n - 1]), device=device, log_capacity=2)
     set_velocity(s.state, n - 1, (1.0, 0.0, 0.0))  # fast: both faces tear within the block
     sim = simulator(s, block_steps=50)
-    sim.run(50)
+    with pytest.raises(BondLogOverflow, match="log_capacity=2"):
+        sim.run(50)
     with pytest.raises(BondLogOverflow, match="log_capacity=2"):
         s.phase.check()
     with pytest.raises(BondLogOverflow, match="log_capacity=2"):

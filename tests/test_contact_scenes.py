@@ -175,12 +175,13 @@ def test_pour_of_1000_bodies_settles(device):
     z0 = s["x"][dyn, 2].copy()
     ke0 = kinetic_energy(model, s)
     ke_max = 0.0
-    for _ in range(6):
+    for _ in range(10):
         sim.run(int(0.08 / sim.dt))
         s = state.numpy()
         ke = kinetic_energy(model, s)
         released = float((model.mass[dyn] * 9.81 * (z0 - s["x"][dyn, 2])).sum())
         ke_max = max(ke_max, ke)
+        print("pour t=%.2f s  kinetic %.3g J" % (sim.time, ke))
         # energy cannot come from nowhere: kinetic ≤ initial kinetic + potential released
         assert ke <= ke0 + released
     x = s["x"][dyn]
