@@ -186,73 +186,69 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
 
 
 @wp.func
-def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
-                qb: wp.quatd, blend: wp.float64) -> SubGeometry:
-    """Sub-contact k of the pair (A, B): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex
-    of B against P_A; else an edge pair (edge of A, edge of B) by its crossing point."""
+def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.quatd, t_vp: wp.vec3d,
+                       R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64) -> SubGeometry:
+    """Vertex kv of shape sv (the vertex body V) against the base polyhedron of shape sp (body P);
+    R_vp, t_vp map V's frame into P's, R_pv back. Returns n from V toward P (world), the weight
+    from V's support margin, and for a vertex on a face the exact couple of the weight's gradient
+    as the torque on V per unit φ (U = w(m) φ, m = n·u, n fixed to P: d/dθ_V m = u × n)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
     out.exact_couple = 0
     out.couple = wp.vec3d(F0, F0, F0)
-    ra = geom.radius[sa]
-    rb = geom.radius[sb]
-    gap = ra + rb
+    out.key = kv
+    rv = geom.radius[sv]
+    rp = geom.radius[sp]
+    gap = rv + rp
+    p = wp.quat_rotate(R_vp, geom.vert[geom.vert_start[sv] + kv]) + t_vp
+    if wp.length(p) > geom.bound[sp] - rp + gap:
+        return out
+    h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp])
+    out.delta = gap - h.sep
+    if out.delta <= F0:
+        return out
+    n_p = -h.normal
+    sm = support_margin(geom, sv, kv, wp.quat_rotate(R_pv, n_p))
+    out.weight = F1 - ramp(sm.value / blend)
+    out.rstar = rv
+    out.n = wp.quat_rotate(qp, n_p)
+    out.c = wp.quat_rotate(qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + xp
+    if h.kind == KIND_FACE:
+        out.exact_couple = 1
+        out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qv, sm.direction), out.n)
+    out.valid = int(out.weight > F0)
+    return out
+
+
+@wp.func
+def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
+                qb: wp.quatd, blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair (A, B): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex
+    of B against P_A; else an edge pair (edge of A, edge of B) by its crossing point."""
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
     R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
     t_ab = wp.quat_rotate_inv(qb, xa - xb)
     R_ba = wp.quat_inverse(R_ab)
     t_ba = wp.quat_rotate_inv(qa, xb - xa)
-    out.key = k
     if k < nva:
-        p = wp.quat_rotate(R_ab, geom.vert[geom.vert_start[sa] + k]) + t_ab
-        if wp.length(p) > geom.bound[sb] - rb + gap:
-            return out
-        h = vertex_vs_polyhedron(geom, sb, p, wp.float64(1.0e-9) * geom.bound[sb])
-        out.delta = gap - h.sep
-        if out.delta <= F0:
-            return out
-        n_b = -h.normal
-        sm = support_margin(geom, sa, k, wp.quat_rotate(R_ba, n_b))
-        out.weight = F1 - ramp(sm.value / blend)
-        out.rstar = ra
-        out.n = wp.quat_rotate(qb, n_b)
-        out.c = wp.quat_rotate(qb, HALF * (p + ra * n_b + h.point - rb * n_b)) + xb
-        if h.kind == KIND_FACE:  # U = w(m) φ, m = n·u with n fixed to B: d/dθ_A m = u × n
-            out.exact_couple = 1
-            out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qa, sm.direction), out.n)
-    elif k < nva + nvb:
-        kb = k - nva
-        out.key = KEY_VB + kb
-        p = wp.quat_rotate(R_ba, geom.vert[geom.vert_start[sb] + kb]) + t_ba
-        if wp.length(p) > geom.bound[sa] - ra + gap:
-            return out
-        h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
-        out.delta = gap - h.sep
-        if out.delta <= F0:
-            return out
-        n_a = h.normal
-        sm = support_margin(geom, sb, kb, -wp.quat_rotate(R_ab, n_a))
-        out.weight = F1 - ramp(sm.value / blend)
-        out.rstar = rb
-        out.n = wp.quat_rotate(qa, n_a)
-        out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
-        if h.kind == KIND_FACE:  # m = (-n)·u with u fixed to B, n fixed to A
-            out.exact_couple = 1
-            out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qb, sm.direction), out.n)
-    else:
-        neb = geom.edge_count[sb]
-        ke = k - nva - nvb
-        ea = ke / neb
-        eb = ke - ea * neb
-        eva = geom.edge_v[geom.edge_start[sa] + ea]
-        va0 = geom.vert_start[sa]
-        a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-        a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-        return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, blend)
-    out.valid = int(out.weight > F0)
-    return out
+        return vertex_sub_contact(geom, sa, sb, k, R_ab, t_ab, R_ba, qa, qb, xb, blend)
+    if k < nva + nvb:
+        out = vertex_sub_contact(geom, sb, sa, k - nva, R_ba, t_ba, R_ab, qb, qa, xa, blend)
+        out.key = KEY_VB + k - nva
+        out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
+        out.couple = -out.couple  # the couple acts on B; A gets the opposite
+        return out
+    neb = geom.edge_count[sb]
+    ke = k - nva - nvb
+    ea = ke / neb
+    eb = ke - ea * neb
+    eva = geom.edge_v[geom.edge_start[sa] + ea]
+    va0 = geom.vert_start[sa]
+    a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
+    a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
+    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, blend)
 
 
 @wp.func
@@ -487,9 +483,9 @@ def contact_forces(
                 fel = sf.f_el * g.n
                 phi = elastic_energy(estar, g) / g.weight
                 fb = fb + fel
-                tb = tb + wp.cross(c - xb, fel) + phi * g.couple
+                tb = tb + wp.cross(c - xb, fel) - phi * g.couple
                 fa = fa - fel
-                ta = ta - wp.cross(c - xa, fel) - phi * g.couple
+                ta = ta - wp.cross(c - xa, fel) + phi * g.couple
             energy += sf.energy
             stiff += g.weight * FOUR_THIRDS * estar * wp.sqrt(g.rstar)
             if g.delta > best_depth:

@@ -191,3 +191,24 @@ def test_pour_of_1000_bodies_settles(device):
     assert np.all(x[:, 2] > 0.0) and np.all(x[:, 2] < lz + 10 * r)
     # settled: the remaining kinetic energy is a small fraction of the peak of the fall
     assert ke < 1e-2 * ke_max
+
+
+@pytest.mark.parametrize("tilt", [0.01, 0.03])
+def test_tilted_face_impact_conserves_energy(device, tilt):
+    """A frictionless, undamped cube lands on a face with a small tilt (its raised vertices inside
+    the hand-over band of the weights), spinning: the weighted law with the analytic couple of the
+    weight's gradient is conservative, so the energy after the bounce equals the energy before."""
+    b = ModelBuilder(gravity=(0, 0, 0))
+    m = b.add_material(Material("g", 1000.0, 1e7, 0.3, friction=0.0, restitution=1.0))
+    b.add_body(shapes.box((2, 2, 0.2), 0.01), m, position=(0, 0, -0.1), kind="fixed")
+    cube = shapes.box((0.1, 0.1, 0.1), 0.01)
+    b.add_body(cube, m, position=(0, 0, 0.09), orientation=Rotation.from_rotvec([tilt, 0.4 * tilt, 0]).as_quat(),
+               velocity=(0.2, 0, -1), angular_velocity=(0, 0, 3.0))
+    model, state = b.finalize(device)
+    sim = Simulator(model, state, reference_speed=4.0)
+    e0 = kinetic_energy(model, state.numpy())
+    sim.run(3000)  # approach, bounce, leave
+    rel = kinetic_energy(model, state.numpy()) / e0 - 1.0
+    # measured 2e-6..5e-6 (time-integration error); without the couple 2e-4 at tilt 0.01, with
+    # its sign flipped 1e-3
+    assert abs(rel) < 2e-5
