@@ -26,6 +26,7 @@ import warp as wp
 from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.generators import pour
+from dpdem_warp.kernels.broad_phase import rebuild_due
 from dpdem_warp.kernels.integration import integrate_bodies
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
@@ -90,8 +91,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
         for _ in range(reps):
             state.f.zero_()
             state.t.zero_()
-            wp.launch(__import__("dpdem_warp.kernels.broad_phase", fromlist=["x"]).rebuild_due, 1,
-                      [c.steps_since, 10**9, c.cond], device=device)
+            wp.launch(rebuild_due, 1, [c.steps_since, 10**9, c.cond], device=device)
     res["phase_bookkeeping_s"] = timed(bookkeeping, repeats, device) / reps
     sim.check()
     res["body_steps_per_s"] = model.n_bodies / res["step_graph_s"]
