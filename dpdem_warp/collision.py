@@ -3,7 +3,6 @@ the launches of one contact step. No allocation and no host read happen per step
 can be captured in a CUDA graph; overflow and errors are flags checked by the Simulator."""
 from __future__ import annotations
 
-import math
 
 import numpy as np
 import warp as wp

@@ -14,7 +14,7 @@ Forces are summed per pair in registers, then added to both bodies with atomics.
 import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
-from .narrow_phase import KIND_EDGE, KIND_FACE, KIND_VERTEX, edge_vs_edge, separated, vertex_vs_polyhedron
+from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, separated, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
 
