@@ -8,7 +8,8 @@ import numpy as np
 import warp as wp
 
 from .kernels import broad_phase as bp
-from .kernels.contact import N_ERR, Diagnostics, History, PairList, contact_forces
+from .kernels.contact import N_ERR, Diagnostics, History, PairList, SlotList, contact_forces
+from .kernels.pair_cull import cull_pairs
 
 
 class CollisionPipeline:
@@ -71,6 +72,15 @@ class CollisionPipeline:
 
         self.hist = [history(), history()]
         self.parity = 0
+        def slot_list():
+            s = SlotList()
+            s.slot = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+            s.n = wp.zeros(1, dtype=wp.int32, device=dev)
+            return s
+
+        self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
+        # pair kernels loop over slots (grid stride): a fixed launch whatever the pair count
+        self.max_blocks = 8 * wp.get_device(dev).sm_count if wp.get_device(dev).is_cuda else 0
         self.tmp_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.tmp_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.tmp_stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
@@ -124,9 +134,16 @@ class CollisionPipeline:
         wp.copy(h.stiff, self.tmp_stiff)
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
+        self.relist()
         wp.copy(self.x_ref, state.x)
         wp.copy(self.q_ref, state.q)
         self.steps_since.zero_()
+
+    def relist(self) -> None:
+        """Rebuild the compact list of occupied slots from the pair list (after a rebuild, or after
+        the pair list was written from outside: a restart, a test)."""
+        self.listed.n.zero_()
+        wp.launch(bp.list_slots, self.model.n_bodies, [self.pairs, self.listed], device=self.model.device)
 
     def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
         """Flag a rebuild (device-side) when the interval elapsed or a body moved more than skin/2,
@@ -140,14 +157,22 @@ class CollisionPipeline:
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers."""
+        dev = self.model.device
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         h_out.used.zero_()
-        wp.launch(contact_forces, self.model.n_bodies * self.M,
-                  [self.model.geometry, bodies, law, self.pairs, self.bond_intact, h_in, h_out, self.errors,
-                   self.diag], device=self.model.device)
+        self.touching.n.zero_()
+        if self.diag.on == 1:
+            for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
+                a.zero_()
+        dim = self.model.n_bodies * self.M
+        wp.launch(cull_pairs, dim, [self.model.geometry, bodies, self.pairs, self.listed, self.bond_intact, h_out,
+                                    self.touching], device=dev, max_blocks=self.max_blocks)
+        wp.launch(contact_forces, dim, [self.model.geometry, bodies, law, self.pairs, self.touching, h_in, h_out,
+                                        self.errors, self.diag], device=dev, max_blocks=self.max_blocks)
         self.parity = 1 - self.parity
 
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M
         cap = self.hist[0].key.shape[0]
-        return int(2 * (n * M * 9 + n * 4) + 2 * (n * M * 8 + cap * 28) + n * 56)
+        # two pair lists, two history buffers, the carry scratch, the two slot lists, x_ref and q_ref
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 16 + cap * 28) + n * M * 16 + 2 * n * M * 4 + n * 56)

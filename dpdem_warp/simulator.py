@@ -171,6 +171,7 @@ class Simulator:
             dst.assign(src)
         self.steps_done = int(scalars["steps_done"])
         self.collision.parity = int(scalars["parity"])
+        self.collision.relist()
         # CUDA graphs run the pair-list rebuild between blocks when the last block flagged one
         self._rebuild_pending = bool(scalars.get("rebuild_pending", True))
         self._graph = None

@@ -7,7 +7,7 @@ with an oriented box in their own frame. Body i's pairs sit in slots i*M .. i*M+
 """
 import warp as wp
 
-from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, PairList
+from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, PairList, SlotList
 from .geometry import F0, ShapeGeometry
 
 wp.set_module_options({"enable_backward": False})
@@ -142,3 +142,15 @@ def carry_history(
             new_start[s] = old_start[o]
             new_count[s] = old_count[o]
             new_stiff[s] = old_stiff[o]
+
+
+@wp.kernel
+def list_slots(pairs: PairList, listed: SlotList):
+    """Thread per body: append its occupied slots to the compact list (listed.n zeroed before)."""
+    i = wp.tid()
+    n = pairs.count[i]
+    if n == 0:
+        return
+    base = wp.atomic_add(listed.n, 0, n)
+    for s in range(n):
+        listed.slot[base + s] = i * pairs.max_per_body + s

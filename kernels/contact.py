@@ -14,7 +14,7 @@ Forces are summed per pair in registers, then added to both bodies with atomics.
 import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
-from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, separated, vertex_vs_polyhedron
+from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, vec_mask, outside_masks, vertex_mask, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
 
@@ -72,6 +72,14 @@ class PairList:
     count: wp.array(dtype=wp.int32)
     other: wp.array(dtype=wp.int32)
     bond: wp.array(dtype=wp.int32)  # bond index joining the pair, -1 if none
+
+
+@wp.struct
+class SlotList:
+    """Compact list of pair slots: slot[0 .. n[0]-1] (capacity: every slot of the PairList)."""
+
+    slot: wp.array(dtype=wp.int32)
+    n: wp.array(dtype=wp.int32)  # [1]
 
 
 @wp.struct
@@ -222,16 +230,14 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
 
 
 @wp.func
-def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
-                qb: wp.quatd, blend: wp.float64) -> SubGeometry:
-    """Sub-contact k of the pair (A, B): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex
-    of B against P_A; else an edge pair (edge of A, edge of B) by its crossing point."""
+def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, R_ab: wp.quatd, t_ab: wp.vec3d,
+                          R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
+                          blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair (A, B) given the relative frames (R_ab, t_ab: A's frame into B's;
+    R_ba, t_ba back): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B against P_A;
+    else an edge pair (edge of A, edge of B) by its crossing point."""
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
-    R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
-    t_ab = wp.quat_rotate_inv(qb, xa - xb)
-    R_ba = wp.quat_inverse(R_ab)
-    t_ba = wp.quat_rotate_inv(qa, xb - xa)
     if k < nva:
         return vertex_sub_contact(geom, sa, sb, k, R_ab, t_ab, R_ba, qa, qb, xb, blend)
     if k < nva + nvb:
@@ -249,6 +255,17 @@ def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa:
     a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
     a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
     return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, blend)
+
+
+@wp.func
+def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
+                qb: wp.quatd, blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair (A, B) at poses (xa, qa), (xb, qb) (world frame)."""
+    R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
+    t_ab = wp.quat_rotate_inv(qb, xa - xb)
+    R_ba = wp.quat_inverse(R_ab)
+    t_ba = wp.quat_rotate_inv(qa, xb - xa)
+    return sub_contact_in_frames(geom, sa, sb, k, R_ab, t_ab, R_ba, t_ba, xa, qa, xb, qb, blend)
 
 
 @wp.func
@@ -358,48 +375,63 @@ def hertz_force(law: ContactLaw, mp: int, m_eff: wp.float64, k_pair: wp.float64,
     return out
 
 
-@wp.kernel
-def contact_forces(
-    geom: ShapeGeometry,
-    bodies: Bodies,
-    law: ContactLaw,
-    pairs: PairList,
-    bond_intact: wp.array(dtype=wp.int32),
-    hist_in: History,
-    hist_out: History,
-    errors: wp.array(dtype=wp.int32),
-    diag: Diagnostics,
-):
-    slot = wp.tid()
-    M = pairs.max_per_body
-    a = slot / M
-    hist_out.count[slot] = 0
-    hist_out.stiff[slot] = F0
-    if diag.on == 1:
-        diag.count[slot] = 0
-        diag.depth[slot] = F0
-        diag.energy[slot] = F0
-    if slot - a * M >= pairs.count[a]:
-        return
-    bnd = pairs.bond[slot]
-    if bnd >= 0:
-        if bond_intact[bnd] > 0:
-            return
+@wp.func
+def edge_near(p0: wp.vec3d, p1: wp.vec3d, centre: wp.vec3d, reach: wp.float64) -> bool:
+    """True if segment p0p1 comes within reach of centre (same frame)."""
+    u = closest_on_segment(centre, p0, p1)
+    return wp.length(p0 + u * (p1 - p0) - centre) <= reach
+
+
+@wp.func
+def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, R_ab: wp.quatd, t_ab: wp.vec3d,
+                     reach_b: wp.float64) -> bool:
+    """Edge ea of A (mapped into B's frame) comes within reach_b of B's centre."""
+    eva = geom.edge_v[geom.edge_start[sa] + ea]
+    va0 = geom.vert_start[sa]
+    a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
+    a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
+    return edge_near(a0, a1, wp.vec3d(F0, F0, F0), reach_b)
+
+
+@wp.func
+def b_edge_candidate(geom: ShapeGeometry, sb: int, eb: int, mask_b: vec_mask, t_ab: wp.vec3d,
+                     reach_a: wp.float64) -> bool:
+    """Edge eb of B may come within the gap of P_A: its ends share no outside plane of A (exact)
+    and it comes within reach_a of A's centre (t_ab, B's frame)."""
+    evb = geom.edge_v[geom.edge_start[sb] + eb]
+    if (vertex_mask(mask_b, evb[0]) & vertex_mask(mask_b, evb[1])) != wp.uint32(0):
+        return False
+    vb0 = geom.vert_start[sb]
+    return edge_near(geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]], t_ab, reach_a)
+
+
+@wp.func
+def has_bit(bits: wp.uint64, e: int) -> bool:
+    return ((bits >> wp.uint64(e)) & wp.uint64(1)) != wp.uint64(0)
+
+
+EDGE_BITS = 64  # edges per shape whose candidacy is precomputed as bits (the rest: tested in the loop)
+
+
+@wp.func
+def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, slot: int, hist_in: History,
+                 hist_out: History, errors: wp.array(dtype=wp.int32), diag: Diagnostics):
+    """Every sub-contact of the pair in this slot, its force and tangential history. Features that
+    cannot touch are skipped by exact tests (outside masks of the vertices, edges whose ends share
+    an outside plane) and the bounding-sphere reach."""
+    a = slot / pairs.max_per_body
     b = pairs.other[slot]
     sa = bodies.shape[a]
     sb = bodies.shape[b]
     xa = bodies.x[a]
     xb = bodies.x[b]
-    if wp.length(xb - xa) > geom.bound[sa] + geom.bound[sb]:
-        return
     qa = bodies.q[a]
     qb = bodies.q[b]
     gap = geom.radius[sa] + geom.radius[sb]
     R_ab = wp.quat_inverse(qb) * qa
-    if separated(geom, sa, sb, R_ab, wp.quat_rotate_inv(qb, xa - xb), gap):
-        return
-    if separated(geom, sb, sa, wp.quat_inverse(R_ab), wp.quat_rotate_inv(qa, xb - xa), gap):
-        return
+    t_ab = wp.quat_rotate_inv(qb, xa - xb)
+    R_ba = wp.quat_inverse(R_ab)
+    t_ba = wp.quat_rotate_inv(qa, xb - xa)
 
     va = bodies.v[a]
     vb = bodies.v[b]
@@ -427,44 +459,53 @@ def contact_forces(
     stiff = F0
     overflow = int(0)
 
-    nvab = geom.vert_count[sa] + geom.vert_count[sb]
+    # which features can touch: outside masks of both vertex sets, then candidate edges as bits
+    mask_a = outside_masks(geom, sa, sb, R_ab, t_ab, gap)
+    mask_b = outside_masks(geom, sb, sa, R_ba, t_ba, gap)
+    nva = geom.vert_count[sa]
+    nvab = nva + geom.vert_count[sb]
+    nea = geom.edge_count[sa]
     neb = geom.edge_count[sb]
-    n_feat = nvab + geom.edge_count[sa] * neb
-    # edge pairs: the ends of A's current edge in B's frame, and whether that edge comes near P_B
-    # (computed once per edge of A, not once per pair of edges)
-    t_ab = wp.quat_rotate_inv(qb, xa - xb)
-    R_ba = wp.quat_inverse(R_ab)
-    t_ba = wp.quat_rotate_inv(qa, xb - xa)
-    va0 = geom.vert_start[sa]
-    vb0 = geom.vert_start[sb]
     reach_a = geom.bound[sa] - geom.radius[sa] + gap
     reach_b = geom.bound[sb] - geom.radius[sb] + gap
-    cur_ea = int(-1)
-    ea_near = bool(False)
-    a0 = wp.vec3d(F0, F0, F0)
-    a1 = wp.vec3d(F0, F0, F0)
-    for k in range(n_feat):
-        g = SubGeometry()
-        g.valid = 0
-        if k < nvab:
-            g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, law.blend)
+    bits_a = wp.uint64(0)
+    for e in range(wp.min(nea, EDGE_BITS)):
+        if a_edge_candidate(geom, sa, e, R_ab, t_ab, reach_b):
+            bits_a = bits_a | (wp.uint64(1) << wp.uint64(e))
+    bits_b = wp.uint64(0)
+    for e in range(wp.min(neb, EDGE_BITS)):
+        if b_edge_candidate(geom, sb, e, mask_b, t_ab, reach_a):
+            bits_b = bits_b | (wp.uint64(1) << wp.uint64(e))
+    n_feat = nvab + nea * neb
+    if (bits_a == wp.uint64(0) and nea <= EDGE_BITS) or (bits_b == wp.uint64(0) and neb <= EDGE_BITS):
+        n_feat = nvab
+
+    k = int(0)
+    while k < n_feat:
+        nxt = k + 1
+        cand = bool(False)
+        if k < nva:
+            cand = vertex_mask(mask_a, k) == wp.uint32(0)
+        elif k < nvab:
+            cand = vertex_mask(mask_b, k - nva) == wp.uint32(0)
         else:
             ea = (k - nvab) / neb
             eb = (k - nvab) - ea * neb
-            if ea != cur_ea:
-                cur_ea = ea
-                eva = geom.edge_v[geom.edge_start[sa] + ea]
-                a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-                a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-                u_a = closest_on_segment(wp.vec3d(F0, F0, F0), a0, a1)
-                ea_near = wp.length(a0 + u_a * (a1 - a0)) <= reach_b
-            if ea_near:
-                evb = geom.edge_v[geom.edge_start[sb] + eb]
-                b0 = geom.vert[vb0 + evb[0]]
-                b1 = geom.vert[vb0 + evb[1]]
-                u_b = closest_on_segment(t_ab, b0, b1)
-                if wp.length(b0 + u_b * (b1 - b0) - t_ab) <= reach_a:
-                    g = edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, law.blend)
+            near_a = bool(False)
+            if ea < EDGE_BITS:
+                near_a = has_bit(bits_a, ea)
+            else:
+                near_a = a_edge_candidate(geom, sa, ea, R_ab, t_ab, reach_b)
+            if not near_a:
+                nxt = nvab + (ea + 1) * neb  # skip the rest of A's edge ea
+            elif eb < EDGE_BITS:
+                cand = has_bit(bits_b, eb)
+            else:
+                cand = b_edge_candidate(geom, sb, eb, mask_b, t_ab, reach_a)
+        g = SubGeometry()
+        g.valid = 0
+        if cand:
+            g = sub_contact_in_frames(geom, sa, sb, k, R_ab, t_ab, R_ba, t_ba, xa, qa, xb, qb, law.blend)
         if g.valid == 1:
             c = g.c
             v_rel = (vb + wp.cross(wb, c - xb)) - (va + wp.cross(wa, c - xa))
@@ -499,6 +540,7 @@ def contact_forces(
                 nsub += 1
             else:
                 overflow = 1
+        k = nxt
     if overflow == 1:
         errors[ERR_SUB_OVERFLOW] = 1
     if diag.on == 1:
@@ -522,3 +564,23 @@ def contact_forces(
     for m in range(nsub):
         hist_out.key[base + m] = keys[m]
         hist_out.slip[base + m] = wp.vec3d(slip_x[m], slip_y[m], slip_z[m])
+
+
+@wp.kernel(grid_stride=True)
+def contact_forces(
+    geom: ShapeGeometry,
+    bodies: Bodies,
+    law: ContactLaw,
+    pairs: PairList,
+    touching: SlotList,
+    hist_in: History,
+    hist_out: History,
+    errors: wp.array(dtype=wp.int32),
+    diag: Diagnostics,
+):
+    """Thread per pair left by the cull (pair_cull.cull_pairs). The work sits in a function so that
+    the idle threads of the fixed launch allocate none of its locals (they cost ~70 ns each on CPU)."""
+    k = wp.tid()
+    if k >= touching.n[0]:
+        return
+    pair_contact(geom, bodies, law, pairs, touching.slot[k], hist_in, hist_out, errors, diag)

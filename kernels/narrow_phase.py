@@ -139,18 +139,56 @@ def edge_vs_edge(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> Edge
 @wp.func
 def separated(g: ShapeGeometry, sa: int, sb: int, R_ab: wp.quatd, t_ab: wp.vec3d, gap: wp.float64) -> bool:
     """Separating-axis filter with early exit: True if some face plane of B has every vertex of A
-    (mapped into B's frame by R_ab, t_ab) farther out than gap = r_A + r_B."""
+    (A's frame mapped into B's by R_ab, t_ab) farther out than gap = r_A + r_B. The face normal is
+    turned into A's frame once per face, so the inner loop is one dot product per vertex."""
     fb0 = g.face_start[sb]
     va0 = g.vert_start[sa]
     nva = g.vert_count[sa]
+    R_ba = wp.quat_inverse(R_ab)
     for f in range(g.face_count[sb]):
         n = g.face_normal[fb0 + f]
-        d = g.face_offset[fb0 + f] + gap
+        d = g.face_offset[fb0 + f] + gap - wp.dot(n, t_ab)
+        n_a = wp.quat_rotate(R_ba, n)
         all_out = bool(True)
         for k in range(nva):
-            if all_out:
-                if wp.dot(n, wp.quat_rotate(R_ab, g.vert[va0 + k]) + t_ab) <= d:
-                    all_out = False
+            if wp.dot(n_a, g.vert[va0 + k]) <= d:
+                all_out = False
+                break
         if all_out:
             return True
     return False
+
+
+MASK_VERTS = 32  # vertices per shape that get an outside mask (the rest are always candidates)
+MASK_FACES = 32  # faces per shape tested for the outside masks (bits of a uint32)
+vec_mask = wp.types.vector(length=MASK_VERTS, dtype=wp.uint32)
+
+
+@wp.func
+def outside_masks(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> vec_mask:
+    """Per vertex k of shape sv (k < MASK_VERTS; R_vp, t_vp map sv's frame into sp's): bit f set
+    when the vertex lies more than gap outside face plane f of sp (f < MASK_FACES). A vertex with a
+    bit set is farther than gap from P_sp, and a segment whose two ends share a bit lies wholly
+    outside that plane: exact rejections for vertex and edge sub-contacts."""
+    m = vec_mask()
+    fp0 = g.face_start[sp]
+    v0 = g.vert_start[sv]
+    nv = wp.min(g.vert_count[sv], MASK_VERTS)
+    R_pv = wp.quat_inverse(R_vp)
+    for f in range(wp.min(g.face_count[sp], MASK_FACES)):
+        n = g.face_normal[fp0 + f]
+        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
+        n_v = wp.quat_rotate(R_pv, n)
+        bit = wp.uint32(1) << wp.uint32(f)
+        for k in range(nv):
+            if wp.dot(n_v, g.vert[v0 + k]) > d:
+                m[k] = m[k] | bit
+    return m
+
+
+@wp.func
+def vertex_mask(m: vec_mask, k: int) -> wp.uint32:
+    """Outside mask of vertex k (0, i.e. 'may touch', beyond MASK_VERTS)."""
+    if k >= MASK_VERTS:
+        return wp.uint32(0)
+    return m[k]

@@ -457,10 +457,12 @@ def run(request):
         trial = count.copy()
         trial[a[~keep]] = 0
         c.pairs.count.assign(trial)
+        c.relist()
         c.errors.zero_()
         c.contact(sim.bodies, sim.law)
         flags[name] = c.errors.numpy().copy()
     c.pairs.count.assign(count)
+    c.relist()
     print(f"\n[{request.param}] build {t1 - t0:.1f} s, kernel {t2 - t1:.2f} s, reference {t3 - t2:.1f} s")
     return dict(pairs=pairs, k=k, ref=ref, delta=pairs["gap"] - ref["d"], x_a=k["x"][a], x_b=k["x"][b], flags=flags)
 

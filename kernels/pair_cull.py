@@ -1,0 +1,52 @@
+"""Per-step cull of the potential-pair list (SPEC §3): a thread per listed pair drops pairs held by
+an intact bond, pairs whose bounding spheres are apart and pairs split by a face plane (separating
+axis), and queues the rest for the contact kernel, so that its threads all carry a pair that may
+touch (full warps on a GPU)."""
+import warp as wp
+
+from .contact import Bodies, History, PairList, SlotList
+from .geometry import F0, ShapeGeometry
+from .narrow_phase import separated
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel(grid_stride=True)
+def cull_pairs(
+    geom: ShapeGeometry,
+    bodies: Bodies,
+    pairs: PairList,
+    listed: SlotList,
+    bond_intact: wp.array(dtype=wp.int32),
+    hist_out: History,
+    touching: SlotList,
+):
+    """Also clears each listed slot's history count and stiffness for this step (the contact
+    kernel writes them again for the pairs that touch)."""
+    k = wp.tid()
+    if k >= listed.n[0]:
+        return
+    slot = listed.slot[k]
+    hist_out.count[slot] = 0
+    hist_out.stiff[slot] = F0
+    bnd = pairs.bond[slot]
+    if bnd >= 0:
+        if bond_intact[bnd] > 0:
+            return
+    a = slot / pairs.max_per_body
+    b = pairs.other[slot]
+    sa = bodies.shape[a]
+    sb = bodies.shape[b]
+    xa = bodies.x[a]
+    xb = bodies.x[b]
+    if wp.length(xb - xa) > geom.bound[sa] + geom.bound[sb]:
+        return
+    qa = bodies.q[a]
+    qb = bodies.q[b]
+    gap = geom.radius[sa] + geom.radius[sb]
+    R_ab = wp.quat_inverse(qb) * qa
+    if separated(geom, sa, sb, R_ab, wp.quat_rotate_inv(qb, xa - xb), gap):
+        return
+    if separated(geom, sb, sa, wp.quat_inverse(R_ab), wp.quat_rotate_inv(qa, xb - xa), gap):
+        return
+    touching.slot[wp.atomic_add(touching.n, 0, 1)] = slot
