@@ -130,8 +130,10 @@ class SubGeometry:
     c: wp.vec3d  # contact point: middle of the overlap [m]
     rstar: wp.float64  # effective radius of the touching features [m]
     weight: wp.float64  # in (0, 1]: hand-over weight between feature families
-    exact_couple: int  # 1: vertex on a face; the weight's gradient is the analytic couple below
-    couple: wp.vec3d  # torque on A per unit φ from the weight's gradient (B gets the opposite)
+    dw_xa: wp.vec3d  # ∂w/∂x_A [1/m]
+    dw_ta: wp.vec3d  # ∂w/∂θ_A, θ a small rotation vector (world) [1/rad]
+    dw_xb: wp.vec3d  # ∂w/∂x_B [1/m]
+    dw_tb: wp.vec3d  # ∂w/∂θ_B [1/rad]
 
 
 @wp.func
@@ -151,17 +153,44 @@ def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blen
 
 
 @wp.func
+def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64, h: wp.float64,
+                         end: int) -> wp.vec3d:
+    """∂w/∂(segment end `end`: 0 a0, 1 a1, 2 b0, 3 b1) of edge_end_weight, by central differences
+    with step h [m] (w depends on the four ends alone; same frame as the inputs) [1/m]."""
+    out = wp.vec3d(F0, F0, F0)
+    for i in range(3):
+        e = wp.vec3d(F0, F0, F0)
+        e[i] = h
+        up = wp.float64(0.0)
+        dn = wp.float64(0.0)
+        if end == 0:
+            up = edge_end_weight(a0 + e, a1, b0, b1, blend)
+            dn = edge_end_weight(a0 - e, a1, b0, b1, blend)
+        elif end == 1:
+            up = edge_end_weight(a0, a1 + e, b0, b1, blend)
+            dn = edge_end_weight(a0, a1 - e, b0, b1, blend)
+        elif end == 2:
+            up = edge_end_weight(a0, a1, b0 + e, b1, blend)
+            dn = edge_end_weight(a0, a1, b0 - e, b1, blend)
+        else:
+            up = edge_end_weight(a0, a1, b0, b1 + e, blend)
+            dn = edge_end_weight(a0, a1, b0, b1 - e, blend)
+        out[i] = (up - dn) / (wp.float64(2.0) * h)
+    return out
+
+
+@wp.func
 def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
-                     R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, blend: wp.float64) -> SubGeometry:
+                     R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
+                     blend: wp.float64) -> SubGeometry:
     """Edge ea of A (ends a0, a1 given in B's frame) against edge eb of B, by the crossing point on
     B's edge measured against P_A: its distance is continuous whether A's closest feature is edge
     a itself or one of a's two faces (an edge lying over a face and crossing its boundary), so no
-    normal-cone switch is needed."""
+    normal-cone switch is needed. The end weight's gradient comes from differences of the weight
+    alone (it depends on the four segment ends), chained to the rigid motions of A and B."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
-    out.exact_couple = 0
-    out.couple = wp.vec3d(F0, F0, F0)
     out.key = 2 * KEY_VB + ea * KEY_VB + eb
     ra = geom.radius[sa]
     rb = geom.radius[sb]
@@ -190,6 +219,56 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     out.n = wp.quat_rotate(qa, n_a)
     out.c = wp.quat_rotate(qa, HALF * (q + ra * n_a + p - rb * n_a)) + xa
     out.valid = int(out.weight > F0)
+    if out.weight > F0 and out.weight < F1:
+        hx = wp.float64(1.0e-7) * (geom.bound[sa] + geom.bound[sb])
+        g0 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 0))
+        g1 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 1))
+        g2 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 2))
+        g3 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 3))
+        xab = xb - xa  # A's edge ends about A's centre: rotate(qb, a) + xb - xa
+        out.dw_xa = g0 + g1
+        out.dw_ta = wp.cross(wp.quat_rotate(qb, a0) + xab, g0) + wp.cross(wp.quat_rotate(qb, a1) + xab, g1)
+        out.dw_xb = g2 + g3
+        out.dw_tb = wp.cross(wp.quat_rotate(qb, b0), g2) + wp.cross(wp.quat_rotate(qb, b1), g3)
+    return out
+
+
+@wp.struct
+class MarginGradient:
+    """Gradient of a support margin m = n·d over the rigid motions of V and P (world frame)."""
+
+    xv: wp.vec3d  # ∂m/∂x_V [1/m]
+    tv: wp.vec3d  # ∂m/∂θ_V [1/rad]
+    xp: wp.vec3d  # ∂m/∂x_P [1/m]
+    tp: wp.vec3d  # ∂m/∂θ_P [1/rad]
+
+
+@wp.func
+def margin_gradient(kind: int, n: wp.vec3d, d: wp.vec3d, e: wp.vec3d, length: wp.float64, r_p: wp.vec3d,
+                    r_q: wp.vec3d) -> MarginGradient:
+    """∂m/∂(x_V, θ_V, x_P, θ_P) of m = n·d, with d fixed in V (d rotates with V) and n the unit
+    vector from V's vertex p to the closest point q of P (distance `length`, r_p = p − x_V,
+    r_q = q − x_P). On a face n is fixed in P; at a vertex of P n = (q − p)/|q − p|; on an edge
+    (unit direction e, fixed in P) n = (I − eeᵀ)(q − p)/|..|, so sliding along e leaves n."""
+    out = MarginGradient()
+    dxn = wp.cross(d, n)
+    zero = wp.vec3d(F0, F0, F0)
+    out.xv = zero
+    out.tv = dxn
+    out.xp = zero
+    out.tp = -dxn
+    if kind == KIND_FACE:
+        return out
+    if kind == KIND_EDGE:
+        k = wp.cross(n, e)
+        g = (wp.dot(d, k) / length) * k
+        out.tp = wp.cross(r_q, g) - wp.dot(d, e) * wp.cross(e, n)
+    else:
+        g = (d - wp.dot(n, d) * n) / length
+        out.tp = wp.cross(r_q, g)
+    out.xv = -g
+    out.tv = dxn - wp.cross(r_p, g)
+    out.xp = g
     return out
 
 
@@ -198,18 +277,17 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
                        R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64) -> SubGeometry:
     """Vertex kv of shape sv (the vertex body V) against the base polyhedron of shape sp (body P);
     R_vp, t_vp map V's frame into P's, R_pv back. Returns n from V toward P (world), the weight
-    from V's support margin, and for a vertex on a face the exact couple of the weight's gradient
-    as the torque on V per unit φ (U = w(m) φ, m = n·u, n fixed to P: d/dθ_V m = u × n)."""
+    w = 1 − ramp(m/blend) from V's support margin m, and w's exact gradient, V in the A slots
+    (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
-    out.exact_couple = 0
-    out.couple = wp.vec3d(F0, F0, F0)
     out.key = kv
     rv = geom.radius[sv]
     rp = geom.radius[sp]
     gap = rv + rp
-    p = wp.quat_rotate(R_vp, geom.vert[geom.vert_start[sv] + kv]) + t_vp
+    vb = geom.vert[geom.vert_start[sv] + kv]
+    p = wp.quat_rotate(R_vp, vb) + t_vp
     if wp.length(p) > geom.bound[sp] - rp + gap:
         return out
     h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp])
@@ -222,10 +300,21 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     out.rstar = rv
     out.n = wp.quat_rotate(qp, n_p)
     out.c = wp.quat_rotate(qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + xp
-    if h.kind == KIND_FACE:
-        out.exact_couple = 1
-        out.couple = (ramp_slope(sm.value / blend) / blend) * wp.cross(wp.quat_rotate(qv, sm.direction), out.n)
     out.valid = int(out.weight > F0)
+    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
+    if slope > F0:
+        e = wp.vec3d(F0, F0, F0)
+        if h.kind == KIND_EDGE:
+            ev = geom.edge_v[geom.edge_start[sp] + h.feature]
+            v0 = geom.vert_start[sp]
+            e = wp.quat_rotate(qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
+        # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
+        mg = margin_gradient(h.kind, out.n, wp.quat_rotate(qv, sm.direction), e,
+                             wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(qv, vb), wp.quat_rotate(qp, h.point))
+        out.dw_xa = -slope * mg.xv
+        out.dw_ta = -slope * mg.tv
+        out.dw_xb = -slope * mg.xp
+        out.dw_tb = -slope * mg.tp
     return out
 
 
@@ -244,7 +333,12 @@ def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, R_ab: w
         out = vertex_sub_contact(geom, sb, sa, k - nva, R_ba, t_ba, R_ab, qb, qa, xa, blend)
         out.key = KEY_VB + k - nva
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
-        out.couple = -out.couple  # the couple acts on B; A gets the opposite
+        dw_x = out.dw_xa  # V is B here: swap the gradient slots
+        dw_t = out.dw_ta
+        out.dw_xa = out.dw_xb
+        out.dw_ta = out.dw_tb
+        out.dw_xb = dw_x
+        out.dw_tb = dw_t
         return out
     neb = geom.edge_count[sb]
     ke = k - nva - nvb
@@ -254,7 +348,7 @@ def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, R_ab: w
     va0 = geom.vert_start[sa]
     a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
     a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, blend)
+    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, xb, qb, blend)
 
 
 @wp.func
@@ -275,48 +369,6 @@ def elastic_energy(estar: wp.float64, g: SubGeometry) -> wp.float64:
         return F0
     kn = FOUR_THIRDS * estar * wp.sqrt(g.rstar)
     return g.weight * TWO_FIFTHS * kn * g.delta * g.delta * wp.sqrt(g.delta)
-
-
-@wp.struct
-class PairWrench:
-    """Generalised elastic forces of one sub-contact: force and torque (about the COM) on A and B."""
-
-    fa: wp.vec3d
-    ta: wp.vec3d
-    fb: wp.vec3d
-    tb: wp.vec3d
-
-
-@wp.func
-def elastic_wrench_fd(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
-                      qb: wp.quatd, blend: wp.float64, estar: wp.float64) -> PairWrench:
-    """-∇ of the weighted elastic energy of sub-contact k by central differences over the 12 rigid
-    degrees of freedom. Used only while a weight is between 0 and 1 and has no analytic gradient,
-    so that hand-overs between feature families stay conservative."""
-    out = PairWrench()
-    hx = wp.float64(1.0e-7) * (geom.bound[sa] + geom.bound[sb])
-    for i in range(3):
-        e = wp.vec3d(F0, F0, F0)
-        e[i] = F1
-        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa + hx * e, qa, xb, qb, blend))
-        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa - hx * e, qa, xb, qb, blend))
-        out.fa[i] = -(up - dn) / (wp.float64(2.0) * hx)
-        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb + hx * e, qb, blend))
-        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb - hx * e, qb, blend))
-        out.fb[i] = -(up - dn) / (wp.float64(2.0) * hx)
-        ha = hx / geom.bound[sa]
-        qp = wp.quat_from_axis_angle(e, ha) * qa
-        qm = wp.quat_from_axis_angle(e, -ha) * qa
-        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qp, xb, qb, blend))
-        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qm, xb, qb, blend))
-        out.ta[i] = -(up - dn) / (wp.float64(2.0) * ha)
-        hb = hx / geom.bound[sb]
-        qp = wp.quat_from_axis_angle(e, hb) * qb
-        qm = wp.quat_from_axis_angle(e, -hb) * qb
-        up = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb, qp, blend))
-        dn = elastic_energy(estar, sub_contact(geom, sa, sb, k, xa, qa, xb, qm, blend))
-        out.tb[i] = -(up - dn) / (wp.float64(2.0) * hb)
-    return out
 
 
 @wp.func
@@ -514,19 +566,13 @@ def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pa
             tb = tb + wp.cross(c - xb, sf.f_visc)
             fa = fa - sf.f_visc
             ta = ta - wp.cross(c - xa, sf.f_visc)
-            if g.weight < F1 and g.exact_couple == 0:
-                el = elastic_wrench_fd(geom, sa, sb, k, xa, qa, xb, qb, law.blend, estar)
-                fa = fa + el.fa
-                ta = ta + el.ta
-                fb = fb + el.fb
-                tb = tb + el.tb
-            else:
-                fel = sf.f_el * g.n
-                phi = elastic_energy(estar, g) / g.weight
-                fb = fb + fel
-                tb = tb + wp.cross(c - xb, fel) - phi * g.couple
-                fa = fa - fel
-                ta = ta - wp.cross(c - xa, fel) + phi * g.couple
+            # -∇(w φ): w times the Hertz force, plus φ times minus the weight's gradient
+            fel = sf.f_el * g.n
+            phi = elastic_energy(estar, g) / g.weight
+            fb = fb + fel - phi * g.dw_xb
+            tb = tb + wp.cross(c - xb, fel) - phi * g.dw_tb
+            fa = fa - fel - phi * g.dw_xa
+            ta = ta - wp.cross(c - xa, fel) - phi * g.dw_ta
             energy += sf.energy
             stiff += g.weight * FOUR_THIRDS * estar * wp.sqrt(g.rstar)
             if g.delta > best_depth:
