@@ -1,0 +1,115 @@
+"""Hand-over weight gradients (kernels/contact.py) against central differences of the weight itself.
+
+A sub-contact's elastic energy is U = w φ; the kernel adds −φ ∇w to the Hertz force, with ∇w over
+the rigid motions (x_A, θ_A, x_B, θ_B) given analytically for vertex sub-contacts
+(margin_gradient: vertex on a face, an edge or a vertex of P) and from differences of the end
+weight alone for edge pairs. Here ∇w is recomputed by central differences of `sub_contact(...)
+.weight` over the 12 rigid degrees of freedom, on the random pairs of test_detection (every kind
+of closest feature, separations around contact). A dropped or mis-signed term (say the rotation
+of P's edge, or the slide of n along an edge) gives O(1) errors on a large share of the
+sub-contacts; the differences themselves are good to ~1e-8 (step 1e-7 of the body size, float64).
+"""
+from __future__ import annotations
+
+import os
+import sys
+
+import numpy as np
+import warp as wp
+
+from dpdem_warp.kernels.contact import F0, F1, Bodies, ContactLaw, sub_contact
+from dpdem_warp.kernels.geometry import ShapeGeometry
+
+sys.path.insert(0, os.path.dirname(__file__))
+from test_detection import build_pairs, build_simulator  # noqa: E402
+
+N_PAIRS = 2000
+DEEP = 0.9  # δ/(r_A + r_B) above which the vertex gradient is floored on purpose (see margin_gradient's caller)
+
+
+@wp.func
+def weight_at(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
+              blend: wp.float64) -> wp.float64:
+    """The weight, or -1e9 where the sub-contact is not valid (a kink: the step crossed its edge)."""
+    g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, blend)
+    if g.valid == 0:
+        return wp.float64(-1.0e9)
+    return g.weight
+
+
+@wp.kernel
+def gradient_errors(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, a_ids: wp.array(dtype=wp.int32),
+                    b_ids: wp.array(dtype=wp.int32), err: wp.array(dtype=wp.float64, ndim=2),
+                    family: wp.array(dtype=wp.int32, ndim=2)):
+    """Per pair and feature k: relative error of the kernel's ∇w (-1 where the weight is 0, 1 or deep)."""
+    i, k = wp.tid()
+    a = a_ids[i]
+    b = b_ids[i]
+    sa = bodies.shape[a]
+    sb = bodies.shape[b]
+    err[i, k] = wp.float64(-1.0)
+    nv = geom.vert_count[sa] + geom.vert_count[sb]
+    if k >= nv + geom.edge_count[sa] * geom.edge_count[sb]:
+        return
+    xa = bodies.x[a]
+    xb = bodies.x[b]
+    qa = bodies.q[a]
+    qb = bodies.q[b]
+    g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, law.blend)
+    if g.valid == 0 or g.weight >= F1 or g.delta > wp.float64(DEEP) * (geom.radius[sa] + geom.radius[sb]):
+        return
+    family[i, k] = int(k >= nv)
+    la = geom.bound[sa]
+    lb = geom.bound[sb]
+    h = wp.float64(1.0e-7) * (la + lb)
+    two = wp.float64(2.0)
+    dxa = wp.vec3d(F0, F0, F0)
+    dxb = wp.vec3d(F0, F0, F0)
+    dta = wp.vec3d(F0, F0, F0)
+    dtb = wp.vec3d(F0, F0, F0)
+    for j in range(3):
+        e = wp.vec3d(F0, F0, F0)
+        e[j] = F1
+        dxa[j] = (weight_at(geom, sa, sb, k, xa + h * e, qa, xb, qb, law.blend)
+                  - weight_at(geom, sa, sb, k, xa - h * e, qa, xb, qb, law.blend)) / (two * h)
+        dxb[j] = (weight_at(geom, sa, sb, k, xa, qa, xb + h * e, qb, law.blend)
+                  - weight_at(geom, sa, sb, k, xa, qa, xb - h * e, qb, law.blend)) / (two * h)
+        ha = h / la
+        dta[j] = (weight_at(geom, sa, sb, k, xa, wp.quat_from_axis_angle(e, ha) * qa, xb, qb, law.blend)
+                  - weight_at(geom, sa, sb, k, xa, wp.quat_from_axis_angle(e, -ha) * qa, xb, qb, law.blend)) / (two * ha)
+        hb = h / lb
+        dtb[j] = (weight_at(geom, sa, sb, k, xa, qa, xb, wp.quat_from_axis_angle(e, hb) * qb, law.blend)
+                  - weight_at(geom, sa, sb, k, xa, qa, xb, wp.quat_from_axis_angle(e, -hb) * qb, law.blend)) / (two * hb)
+    # torques per unit length of the body, so that every slot weighs like a force
+    scale = wp.length(dxa) + wp.length(dxb) + wp.length(dta) / la + wp.length(dtb) / lb
+    diff = (wp.length(g.dw_xa - dxa) + wp.length(g.dw_xb - dxb) + wp.length(g.dw_ta - dta) / la
+            + wp.length(g.dw_tb - dtb) / lb)
+    err[i, k] = diff / wp.max(scale, wp.float64(1.0e-300))
+    if scale > wp.float64(1.0e6) / h:  # a difference spans a switch of validity: no gradient there
+        err[i, k] = wp.float64(-2.0)
+
+
+def test_weight_gradients_match_differences(device):
+    pairs = build_pairs(n_pairs=N_PAIRS)
+    sim, a, b = build_simulator(pairs, device)
+    geom = sim.model.geometry
+    n_feat = int(max(2 * len(s.vertices) + len(s.edges) ** 2 for s in sim.model.shapes))
+    err = wp.zeros((len(a), n_feat), dtype=wp.float64, device=device)
+    family = wp.full((len(a), n_feat), -1, dtype=wp.int32, device=device)
+    wp.launch(gradient_errors, (len(a), n_feat), [geom, sim.bodies, sim.law, wp.array(a, dtype=wp.int32, device=device),
+                                                  wp.array(b, dtype=wp.int32, device=device), err, family],
+              device=device)
+    e, fam = err.numpy(), family.numpy()
+    for name, f in (("vertex", 0), ("edge pair", 1)):
+        v = e[(fam == f) & (e >= 0)]
+        p50, p95, p99 = np.percentile(v, [50, 95, 99])
+        print(f"{name}: {len(v)} blended sub-contacts, relative error median {p50:.2e}, 95% {p95:.2e}, "
+              f"99% {p99:.2e}, max {v.max():.2e}")
+        assert len(v) >= 300, f"too few blended {name} sub-contacts ({len(v)}) to test"
+        # median: difference noise (measured 1e-9 vertex, 1e-8 edge pairs). Tails: vertex 99 % at
+        # 9e-7 (a few within a step of the max in the support margin). Edge pairs: 3 % above 1e-4,
+        # where an end margin's unit(q - v) has |q - v| (the base gap at a segment end) near zero,
+        # so both difference schemes lose their accuracy (the large hand-over force that
+        # test_detection's HANDOVER_FORCE describes).
+        assert p50 < 1e-6, f"{name} weight gradient disagrees with differences"
+        assert (p99 if f == 0 else p95) < 1e-4, f"{name} weight gradient disagrees with differences in the tail"
