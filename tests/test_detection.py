@@ -604,16 +604,16 @@ def test_deep_overlap_normal_points_from_a_to_b(run):
 
 
 HANDOVER_FORCE = (
-    "Net contact force on B points toward A in 14 of 4992 SEPARATED pairs in contact (cos with the "
-    "closest-point direction down to -0.69) and in 93 of 2507 intersecting pairs. Separated pairs: "
+    "Net contact force on B points toward A in 11 of 4992 SEPARATED pairs in contact (cos with the "
+    "closest-point direction down to -0.38) and in 92 of 2507 intersecting pairs. Separated pairs: "
     "every sub-contact normal has a positive component along the closest-point direction (each joins a "
     "point of B to a point of A across the separating slab), so the backward part is the hand-over term "
-    "-U grad(w) that contact_forces adds through elastic_wrench_fd (kernels/contact.py, 'if g.weight < F1 "
-    "and g.exact_couple == 0') for edge-edge end weights and vertex support-margin weights "
-    "(edge_end_weight/end_margin, support_margin): end_margin uses unit(q - v) with |q - v| ~ the "
-    "base-polyhedron gap, so |grad w| ~ 1/(blend |q - v|) dwarfs k_n delta^1.5 when r >> gap. Same "
-    "scene with law.blend = 1e-6 (sharp weights): no separated failure (min cos +0.78), 37 intersecting "
-    "ones (crossed edges, see the xfail above); |F| with blend 0.1 is up to 100x (> 2x in 293 of 4992 "
+    "-phi grad(w) that contact_forces adds (kernels/contact.py: margin_gradient for vertex support-margin "
+    "weights, edge_weight_gradient for edge-pair end weights): end_margin uses unit(q - v) with |q - v| ~ "
+    "the base-polyhedron gap, so |grad w| ~ 1/(blend |q - v|) dwarfs k_n delta^1.5 when r >> gap. Measured "
+    "before the analytic gradients (energy differences, same model): 14 separated pairs, min cos -0.69; "
+    "with law.blend = 1e-6 (sharp weights) no separated failure (min cos +0.78), 37 intersecting ones "
+    "(crossed edges, see the xfail above); |F| with blend 0.1 was up to 100x (> 2x in 293 of 4992 "
     "separated pairs) the sharp-weight force, a stiffness the stable dt (from k_n) does not cover.")
 
 
