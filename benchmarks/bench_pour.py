@@ -2,14 +2,18 @@
 
     python benchmarks/bench_pour.py --device cuda:0 --sizes 1e3 1e4 1e5 1e6 --out bench_pour.json
 
-Each size: mixed dilated polyhedra (cubes, hexagonal prisms, hulls) packed on a lattice just apart
-from contact in an open box, settled for `--warmup` steps so that the contact network is realistic,
-then timed. Reported per size (medians of `--repeats`):
+Each size: a settled, dense pile of mixed dilated polyhedra (cubes, hexagonal prisms, hulls) in an
+open box, made by tiling the pile of benchmarks/data/pile_tile.npz (benchmarks/pile_tile.py; see
+build()). `--warmup` steps (default 300) only re-form the tangential history and let the tile seams
+relax, then the steps are timed. Reported per size (medians of `--repeats`):
 - step_graph: a block of steps captured in one CUDA graph (on CPU: direct launches), list
   rebuilds included as they fall due (device-side decision);
 - step_direct: the same steps launched one by one from Python (the baseline of this run);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
-  forces, integration, bookkeeping (force zeroing and the rebuild check).
+  forces, integration, bookkeeping (force zeroing and the rebuild check);
+- the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
+  (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
+  `escaped`, the grains whose COM left the box.
 Results go to stdout as a table and to JSON with the device, sizes and settings.
 """
 from __future__ import annotations
@@ -23,31 +27,43 @@ import time
 import numpy as np
 import warp as wp
 
-from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
-from dpdem_warp.generators import pour
 from dpdem_warp.kernels.broad_phase import rebuild_due
 from dpdem_warp.kernels.integration import integrate_bodies
-from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
+from pile_tile import (REFERENCE_SPEED, TILE_PATH, WALL, add_container, contact_stats, extents, input_pose, load_tile,
+                       pile_kinds, pile_material)
 
 
-def build(n: int, device: str, seed: int = 0):
+def build(n: int, device: str, tile_path=TILE_PATH):
+    """Exactly n grains: k × k copies of the settled tile (k = ceil(sqrt(n / tile grains))) side by side
+    at a pitch of the tile side, in ONE container (floor + 4 walls) around the set, tile walls removed.
+    Every copy keeps its lowest ~n / k² grains (by COM height; the first n mod k² copies one more), so
+    the pile is uniform and what remains is still supported. Grains keep their settled poses and
+    velocities. No gap at the seams: the committed tile's solids reach at most 0.66 mm past its walls,
+    both sides together (pile_tile.seam_report), about their overlap with the floor (0.45 mm).
+    Frame: floor top at z = 0, the set centred on x = y = 0 [m]."""
+    tile = load_tile(tile_path)
+    kinds = pile_kinds()
     b = ModelBuilder()
-    ice = b.add_material(Material("ice", 917.0, 1e8, 0.3, friction=0.3, restitution=0.3))
-    kinds = [shapes.box((0.1, 0.1, 0.1), 0.01), shapes.regular_prism(6, 0.06, 0.08, 0.01),
-             shapes.convex_hull(np.random.default_rng(3).normal(0, 0.03, (10, 3)), 0.006)]
-    spacing = 2.02 * max(k.bounding_radius for k in kinds)  # bounding spheres just apart: dense from the start
-    layers = max(1, round((n / 1e4) ** (1 / 3) * 4))  # deeper piles for larger sizes
-    per_layer = math.ceil(n / layers)
-    side = math.ceil(math.sqrt(per_layer)) * spacing + 0.2
-    lz = layers * spacing + 0.5
-    t = 0.2
-    for size, at in [((side + 2 * t, side + 2 * t, t), (0, 0, -t / 2)), ((t, side + 2 * t, lz), (-(side + t) / 2, 0, lz / 2)),
-                     ((t, side + 2 * t, lz), ((side + t) / 2, 0, lz / 2)), ((side, t, lz), (0, -(side + t) / 2, lz / 2)),
-                     ((side, t, lz), (0, (side + t) / 2, lz / 2))]:
-        b.add_body(shapes.box(size, 0.01), ice, position=at, kind="fixed")
-    pour(b, kinds, ice, n, (side, side, lz), spacing=spacing, base_height=0.02, speed=0.1, seed=seed)
+    ice = b.add_material(pile_material())
+    m = len(tile["kind"])
+    k = 1 + math.isqrt(-(-n // m) - 1)  # smallest k with k² tiles ≥ n grains
+    side = float(tile["side"])
+    centres = (np.arange(k) - 0.5 * (k - 1)) * side
+    cx, cy = np.meshgrid(centres, centres, indexing="ij")
+    shift = np.stack([cx.ravel(), cy.ravel(), np.zeros(k * k)], axis=1)
+    keep = np.full(k * k, n // (k * k)) + (np.arange(k * k) < n % (k * k))
+    rank = np.empty(m, dtype=np.int64)
+    rank[np.argsort(tile["x"][:, 2], kind="stable")] = np.arange(m)
+    mask = rank[None, :] < keep[:, None]  # (copy, tile grain)
+    copy, grain = np.nonzero(mask)
+    kind = tile["kind"][grain].astype(np.int64)
+    _, hi = extents(kinds, tile["kind"], tile["x"], tile["q"])
+    add_container(b, ice, k * side, float(hi[:, 2].max()) + 0.2)
+    pos, quat = input_pose(kinds, kind, tile["x"][grain] + shift[copy], tile["q"][grain])
+    b.add_bodies(kinds, pos, ice, orientation=quat, shape_index=kind, velocities=tile["v"][grain],
+                 angular_velocities=tile["w"][grain], name_prefix="grain")
     return b.finalize(device)
 
 
@@ -66,17 +82,20 @@ def timed(fn, repeats: int, device: str) -> float:
 def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> dict:
     t0 = time.perf_counter()
     model, state = build(n, device)
-    sim = Simulator(model, state, reference_speed=2.0, block_steps=block)
+    sim = Simulator(model, state, reference_speed=REFERENCE_SPEED, block_steps=block)
     setup = time.perf_counter() - t0
-    sim.run(warmup)  # settle into contact; compiles kernels and captures the graph
+    sim.run(warmup)  # re-forms tangential history, relaxes the seams; compiles kernels, captures the graph
     c = sim.collision
-    res = dict(bodies=model.n_bodies, setup_s=setup, dt=sim.dt, block_steps=sim.block_steps,
-               pairs=int(c.pairs.count.numpy().sum()), grid_dims=c.grid_dims, max_pairs_per_body=c.M)
+    res = dict(bodies=model.n_bodies, setup_s=setup, dt=sim.dt, block_steps=sim.block_steps, grid_dims=c.grid_dims,
+               max_pairs_per_body=c.M)
     res["step_graph_s"] = timed(sim._run_block, repeats, device) / sim.block_steps
     use_graph = sim.use_graph
     sim.use_graph = False
     res["step_direct_s"] = timed(sim._run_block, max(1, repeats // 2), device) / sim.block_steps
     sim.use_graph = use_graph
+    # the phase loops below integrate stale forces and load tangential springs without motion: keep
+    # the timed pose to count its contacts afterwards
+    pose = {k: wp.clone(getattr(state, k)) for k in ("x", "q", "v", "w")}
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
@@ -98,6 +117,13 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     res["steps_per_s"] = 1.0 / res["step_graph_s"]
     res["graph_speedup_vs_direct"] = res["step_direct_s"] / res["step_graph_s"]
     res["rebuilds_per_step"] = 1.0 / c.interval
+    for k, a in pose.items():
+        wp.copy(getattr(state, k), a)
+    res.update(contact_stats(sim))
+    x = state.x.numpy()
+    half = x[2, 0] - WALL / 2  # body 2 is the +x wall (add_container)
+    grain = x[model.body_kind == 0]
+    res["escaped"] = int(((np.abs(grain[:, :2]) > half).any(axis=1) | (grain[:, 2] < 0)).sum())
     return res
 
 
@@ -106,7 +132,7 @@ def main() -> None:
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--sizes", nargs="+", type=float, default=[1e3, 1e4])
     ap.add_argument("--block", type=int, default=50, help="steps per captured graph")
-    ap.add_argument("--warmup", type=int, default=2000)
+    ap.add_argument("--warmup", type=int, default=300, help="steps before timing (the pile is settled already)")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default="bench_pour.json")
     args = ap.parse_args()
@@ -115,6 +141,10 @@ def main() -> None:
     info = dict(device=args.device, device_name=dev.name, warp=wp.__version__, host=platform.node(),
                 block=args.block, warmup=args.warmup, repeats=args.repeats, precision="float64",
                 date=time.strftime("%Y-%m-%d %H:%M:%S"))
+    tile = load_tile()
+    info["tile"] = dict(path=str(TILE_PATH.relative_to(TILE_PATH.parents[2])), bodies=len(tile["kind"]),
+                        side_m=float(tile["side"]), seed=int(tile["seed"]),
+                        ke_ratio=float(tile["ke_final"] / tile["ke_peak"]))
     rows = []
     for n in args.sizes:
         r = bench_size(int(n), args.device, args.block, args.warmup, args.repeats)
@@ -123,11 +153,11 @@ def main() -> None:
             json.dump(dict(info=info, results=rows), f, indent=1)
     print(f"\npour benchmark on {dev.name} ({args.device}), Warp {wp.__version__}, float64, medians of {args.repeats}")
     print(f"{'bodies':>9} {'body-steps/s':>13} {'steps/s':>9} {'graph/direct':>12} {'rebuild':>9} {'contact':>9} "
-          f"{'integrate':>9} {'other':>9}  (phase times per call, ms)")
+          f"{'integrate':>9} {'other':>9} {'touch/body':>10}  (phase times per call, ms)")
     for r in rows:
         print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['graph_speedup_vs_direct']:>12.2f} "
               f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} {1e3 * r['phase_integrate_s']:>9.3f} "
-              f"{1e3 * r['phase_bookkeeping_s']:>9.3f}")
+              f"{1e3 * r['phase_bookkeeping_s']:>9.3f} {r['touching_pairs_per_body']:>10.2f}")
 
 
 if __name__ == "__main__":
