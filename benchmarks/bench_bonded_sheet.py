@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import math
 import platform
 import sys
@@ -168,10 +169,21 @@ def main(argv=None):
     args.steps = args.steps or (2000 if cuda else 200)
     dev = wp.get_device(args.device)
     results = []
+    out = dict(device=dict(name=dev.name, alias=dev.alias, is_cuda=cuda, warp=wp.__version__,
+                           host=platform.node(), python=sys.version.split()[0]),
+               settings=dict(mesh=args.mesh, placement=args.placement, steps=args.steps, block=args.block,
+                             max_pairs_per_body=args.max_pairs,
+                             graph=args.graph, pre_broken_fraction=args.broken, cell=1.0, thickness=0.5,
+                             radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
+               results=results)
     for n in args.sizes:
         for order in (["morton", "random"] if args.random and n <= args.random_max else ["morton"]):
             r = bench_one(int(n), args, order)
             results.append(r)
+            tmp = f"{args.json}.tmp"  # rewritten after every run, write-then-rename: a crash keeps what was measured
+            with open(tmp, "w") as fh:
+                json.dump(out, fh, indent=1)
+            os.replace(tmp, args.json)
             print(f"{order:7s} N={r['elements']:>9d} bonds={r['bonds']:>9d} pts={r['bond_points']:>9d} "
                   f"step={r['step_s'] * 1e3:9.4f} ms  {r['element_steps_per_s']:.3e} el-steps/s  "
                   f"{r['bond_point_steps_per_s']:.3e} pt-steps/s", flush=True)
@@ -194,15 +206,6 @@ def main(argv=None):
         if "random" in rs and "morton" in rs:
             print(f"N≈{int(n)}: Morton order is {rs['random']['step_s'] / rs['morton']['step_s']:.2f}× faster "
                   f"than random order (full step)")
-    out = dict(device=dict(name=dev.name, alias=dev.alias, is_cuda=cuda, warp=wp.__version__,
-                           host=platform.node(), python=sys.version.split()[0]),
-               settings=dict(mesh=args.mesh, placement=args.placement, steps=args.steps, block=args.block,
-                             max_pairs_per_body=args.max_pairs,
-                             graph=args.graph, pre_broken_fraction=args.broken, cell=1.0, thickness=0.5,
-                             radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
-               results=results)
-    with open(args.json, "w") as fh:
-        json.dump(out, fh, indent=1)
     print(f"wrote {args.json}")
     return out
 

@@ -24,6 +24,7 @@ sys.path.insert(0, os.path.dirname(__file__))
 from test_detection import build_pairs, build_simulator  # noqa: E402
 
 N_PAIRS = 2000
+vec_grad = wp.types.vector(length=12, dtype=wp.float64)
 DEEP = 0.9  # δ/(r_A + r_B) above which the vertex gradient is floored on purpose (see margin_gradient's caller)
 
 
@@ -62,24 +63,34 @@ def gradient_errors(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, a_ids:
     la = geom.bound[sa]
     lb = geom.bound[sb]
     h = wp.float64(1.0e-7) * (la + lb)
-    two = wp.float64(2.0)
-    dxa = wp.vec3d(F0, F0, F0)
-    dxb = wp.vec3d(F0, F0, F0)
-    dta = wp.vec3d(F0, F0, F0)
-    dtb = wp.vec3d(F0, F0, F0)
-    for j in range(3):
+    # the 24 perturbed poses in one loop (one call site: the sub-contact is inlined once)
+    grad = vec_grad()
+    for m in range(24):
+        slot = m / 2  # 0-2 x_A, 3-5 x_B, 6-8 θ_A, 9-11 θ_B
+        sign = wp.float64(1.0) - wp.float64(2.0) * wp.float64(m % 2)
         e = wp.vec3d(F0, F0, F0)
-        e[j] = F1
-        dxa[j] = (weight_at(geom, sa, sb, k, xa + h * e, qa, xb, qb, law.blend)
-                  - weight_at(geom, sa, sb, k, xa - h * e, qa, xb, qb, law.blend)) / (two * h)
-        dxb[j] = (weight_at(geom, sa, sb, k, xa, qa, xb + h * e, qb, law.blend)
-                  - weight_at(geom, sa, sb, k, xa, qa, xb - h * e, qb, law.blend)) / (two * h)
-        ha = h / la
-        dta[j] = (weight_at(geom, sa, sb, k, xa, wp.quat_from_axis_angle(e, ha) * qa, xb, qb, law.blend)
-                  - weight_at(geom, sa, sb, k, xa, wp.quat_from_axis_angle(e, -ha) * qa, xb, qb, law.blend)) / (two * ha)
-        hb = h / lb
-        dtb[j] = (weight_at(geom, sa, sb, k, xa, qa, xb, wp.quat_from_axis_angle(e, hb) * qb, law.blend)
-                  - weight_at(geom, sa, sb, k, xa, qa, xb, wp.quat_from_axis_angle(e, -hb) * qb, law.blend)) / (two * hb)
+        e[slot % 3] = F1
+        pxa = xa
+        pxb = xb
+        pqa = qa
+        pqb = qb
+        step = h
+        if slot < 3:
+            pxa = xa + sign * h * e
+        elif slot < 6:
+            pxb = xb + sign * h * e
+        elif slot < 9:
+            step = h / la
+            pqa = wp.quat_from_axis_angle(e, sign * step) * qa
+        else:
+            step = h / lb
+            pqb = wp.quat_from_axis_angle(e, sign * step) * qb
+        grad[slot] = grad[slot] + sign * weight_at(geom, sa, sb, k, pxa, pqa, pxb, pqb, law.blend) / (
+            wp.float64(2.0) * step)
+    dxa = wp.vec3d(grad[0], grad[1], grad[2])
+    dxb = wp.vec3d(grad[3], grad[4], grad[5])
+    dta = wp.vec3d(grad[6], grad[7], grad[8])
+    dtb = wp.vec3d(grad[9], grad[10], grad[11])
     # torques per unit length of the body, so that every slot weighs like a force
     scale = wp.length(dxa) + wp.length(dxb) + wp.length(dta) / la + wp.length(dtb) / lb
     diff = (wp.length(g.dw_xa - dxa) + wp.length(g.dw_xb - dxb) + wp.length(g.dw_ta - dta) / la
