@@ -1,0 +1,100 @@
+"""Registers, stack frame and spills of the CUDA kernels, without a GPU.
+
+Compiles the kernel modules to PTX for one architecture with Warp's ahead-of-time compiler (NVRTC,
+bundled with warp-lang), then assembles each with ``ptxas -v`` (CUDA toolkit, must be on PATH)
+and prints, per kernel: registers per thread, stack frame, spill stores/loads, and the resident
+threads per SM that the register count allows (65,536 registers per SM on sm_80/sm_90).
+A high register count and spills mean few resident warps, so a long per-thread narrow phase is
+latency-bound on the GPU; this is the quick check of a kernel change when no GPU is at hand.
+
+    python benchmarks/kernel_resources.py                      # sm_90 (H100/H200), all modules
+    python benchmarks/kernel_resources.py --modules contact --json out.json
+"""
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import re
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import warp as wp
+
+MODULES = ["contact", "pair_cull", "broad_phase", "bond", "integration"]
+REGISTERS_PER_SM = 65536
+
+
+def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
+    """ptxas -v of one PTX file: one dict per entry function."""
+    text = ptx.read_bytes().replace(b"\0", b"").decode()
+    # NVRTC may emit a newer PTX ISA than the local ptxas knows; the kernels use no newer features
+    text = re.sub(r"^\.version \d+\.\d+", ".version 8.0", text, count=1, flags=re.M)
+    with tempfile.TemporaryDirectory() as tmp:
+        src = Path(tmp) / "k.ptx"
+        src.write_text(text)
+        res = subprocess.run([ptxas, "-v", f"-arch=sm_{arch}", str(src), "-o", str(Path(tmp) / "k.cubin")],
+                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    if res.returncode != 0:
+        raise RuntimeError(f"ptxas failed on {ptx.name}: {res.stdout.strip()[-500:]}")
+    props, kernels, name = {}, [], None
+    for line in res.stdout.splitlines():
+        m = re.search(r"Compiling entry function '(\w+)'", line)
+        if m:
+            kernels.append(dict(entry=m.group(1)))
+        m = re.search(r"Function properties for (\S+)", line)
+        if m:
+            name = m.group(1)
+        m = re.search(r"(\d+) bytes stack frame, (\d+) bytes spill stores, (\d+) bytes spill loads", line)
+        if m and name is not None:
+            props[name] = tuple(int(g) for g in m.groups())
+        m = re.search(r"Used (\d+) registers(?:.*?(\d+) bytes cumulative stack size)?", line)
+        if m and kernels:
+            kernels[-1].update(registers=int(m.group(1)), cumulative_stack_bytes=int(m.group(2) or 0))
+    out = []
+    for k in kernels:
+        if not k["entry"].endswith("_cuda_kernel_forward"):
+            continue
+        own = props.get(k["entry"], (0, 0, 0))
+        # spills of the functions ptxas kept out of line (called from the module's kernels)
+        callees = [v for n, v in props.items() if not n.endswith(("_cuda_kernel_forward", "_cuda_kernel_backward"))]
+        regs = k.get("registers", 0)
+        out.append(dict(kernel=re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", k["entry"]), registers=regs,
+                        stack_bytes=k.get("cumulative_stack_bytes", own[0]), spill_stores=own[1], spill_loads=own[2],
+                        module_out_of_line_spill_stores=sum(v[1] for v in callees),
+                        resident_threads_per_sm=min(2048, REGISTERS_PER_SM // max(regs, 1) // 32 * 32)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--arch", type=int, default=90)
+    ap.add_argument("--modules", nargs="+", default=MODULES, choices=MODULES)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+    ptxas = shutil.which("ptxas")
+    if ptxas is None:
+        raise SystemExit("ptxas not found on PATH (it comes with the CUDA toolkit)")
+    wp.config.quiet = True
+    wp.init()
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.modules:
+            mod = importlib.import_module(f"dpdem_warp.kernels.{name}")
+            for path in wp.compile_aot_module(mod, arch=args.arch, module_dir=Path(tmp) / name, use_ptx=True):
+                for k in ptx_resources(Path(path), args.arch, ptxas):
+                    rows.append(dict(module=name, **k))
+    print(f"\nCUDA kernel resources, sm_{args.arch}, Warp {wp.__version__} (NVRTC PTX, {ptxas})")
+    print(f"{'module':12s} {'kernel':28s} {'regs':>5s} {'stack B':>8s} {'spill st':>9s} {'spill ld':>9s} {'threads/SM':>10s}")
+    for r in rows:
+        print(f"{r['module']:12s} {r['kernel']:28s} {r.get('registers', 0):5d} {r.get('stack_bytes', 0):8d} "
+              f"{r.get('spill_stores', 0):9d} {r.get('spill_loads', 0):9d} {r.get('resident_threads_per_sm', 0):10d}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(dict(arch=args.arch, warp=wp.__version__, ptxas=ptxas, kernels=rows),
+                                              indent=1))
+
+
+if __name__ == "__main__":
+    main()
