@@ -58,12 +58,9 @@ def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
         if not k["entry"].endswith("_cuda_kernel_forward"):
             continue
         own = props.get(k["entry"], (0, 0, 0))
-        # spills of the functions ptxas kept out of line (called from the module's kernels)
-        callees = [v for n, v in props.items() if not n.endswith(("_cuda_kernel_forward", "_cuda_kernel_backward"))]
         regs = k.get("registers", 0)
         out.append(dict(kernel=re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", k["entry"]), registers=regs,
                         stack_bytes=k.get("cumulative_stack_bytes", own[0]), spill_stores=own[1], spill_loads=own[2],
-                        module_out_of_line_spill_stores=sum(v[1] for v in callees),
                         resident_threads_per_sm=min(2048, REGISTERS_PER_SM // max(regs, 1) // 32 * 32)))
     return out
 

@@ -31,6 +31,16 @@ def _mpl():
     return plt
 
 
+def _save(plt, fig, path, title: str | None = None) -> str:
+    """Lay out, write (PNG at 120 dpi, or by the suffix of path) and close a figure; returns path."""
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return str(path)
+
+
 def _series(h5, path):
     ds = h5[path]
     cols = [c.decode() if isinstance(c, bytes) else str(c) for c in ds.attrs["columns"]]
@@ -75,11 +85,7 @@ def plot_loads(results, path, structures=None) -> str:
             ax.legend(loc="upper right", fontsize=7, ncol=3)
         axes[-1, 0].set_xlabel("t [s]")
         axes[-1, 1].set_xlabel("t [s]")
-    fig.suptitle("Loads on structures (by the elements, about the structure COM, world axes)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return str(path)
+    return _save(plt, fig, path, "Loads on structures (by the elements, about the structure COM, world axes)")
 
 
 def spectra(t: np.ndarray, y: np.ndarray, nperseg: int | None = None):
@@ -120,11 +126,7 @@ def plot_spectra(results, path, structures=None, nperseg: int | None = None) -> 
         else:
             ax.text(0.5, 0.5, "no load (zero force throughout)", transform=ax.transAxes, ha="center")
     axes[-1, 0].set_xlabel("frequency [Hz]")
-    fig.suptitle("Load spectra (Welch)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return str(path)
+    return _save(plt, fig, path, "Load spectra (Welch)")
 
 
 def plot_energy(results, path) -> str:
@@ -141,10 +143,7 @@ def plot_energy(results, path) -> str:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     ax.set_title("Energy budget (dynamic elements; gravity potential relative to z = 0)")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return str(path)
+    return _save(plt, fig, path)
 
 
 # ------------------------------------------------------------------------------------ field
@@ -242,10 +241,7 @@ def plot_field(results, path, time: float | None = None, view: str = "top", colo
         step, t, key = snaps[k]
         fig, ax = plt.subplots(figsize=(8, 6))
         _draw(ax, model, h5["snapshots"][key], view, color, f"{view} view, t = {t:.4g} s (step {step})")
-        fig.tight_layout()
-        fig.savefig(path, dpi=120)
-        plt.close(fig)
-    return str(path)
+        return _save(plt, fig, path)
 
 
 def animate_field(results, path, view: str = "top", color: str = "auto", fps: float = 10.0,

@@ -220,7 +220,9 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     out.c = wp.quat_rotate(qa, HALF * (q + ra * n_a + p - rb * n_a)) + xa
     out.valid = int(out.weight > F0)
     if out.weight > F0 and out.weight < F1:
-        hx = wp.float64(1.0e-7) * (geom.bound[sa] + geom.bound[sb])
+        # step: at 1e-7 of the body sizes 1 % of the gradients were off by > 1e-4 (not converged;
+        # tests/test_weight_gradient.py), at 1e-9 the 99th percentile is 3e-6
+        hx = wp.float64(1.0e-9) * (geom.bound[sa] + geom.bound[sb])
         g0 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 0))
         g1 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 1))
         g2 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 2))
@@ -318,19 +320,37 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     return out
 
 
+@wp.struct
+class PairFrames:
+    """Relative frames of a pair: p_B = R_ab p_A + t_ab maps A's body frame into B's; R_ba, t_ba back."""
+
+    R_ab: wp.quatd
+    t_ab: wp.vec3d
+    R_ba: wp.quatd
+    t_ba: wp.vec3d
+
+
 @wp.func
-def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, R_ab: wp.quatd, t_ab: wp.vec3d,
-                          R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
-                          blend: wp.float64) -> SubGeometry:
-    """Sub-contact k of the pair (A, B) given the relative frames (R_ab, t_ab: A's frame into B's;
-    R_ba, t_ba back): k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B against P_A;
+def pair_frames(xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd) -> PairFrames:
+    out = PairFrames()
+    out.R_ab = wp.quat_inverse(qb) * qa
+    out.t_ab = wp.quat_rotate_inv(qb, xa - xb)
+    out.R_ba = wp.quat_inverse(out.R_ab)
+    out.t_ba = wp.quat_rotate_inv(qa, xb - xa)
+    return out
+
+
+@wp.func
+def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, fr: PairFrames, xa: wp.vec3d, qa: wp.quatd,
+                          xb: wp.vec3d, qb: wp.quatd, blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair (A, B) given the relative frames fr: k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B against P_A;
     else an edge pair (edge of A, edge of B) by its crossing point."""
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
     if k < nva:
-        return vertex_sub_contact(geom, sa, sb, k, R_ab, t_ab, R_ba, qa, qb, xb, blend)
+        return vertex_sub_contact(geom, sa, sb, k, fr.R_ab, fr.t_ab, fr.R_ba, qa, qb, xb, blend)
     if k < nva + nvb:
-        out = vertex_sub_contact(geom, sb, sa, k - nva, R_ba, t_ba, R_ab, qb, qa, xa, blend)
+        out = vertex_sub_contact(geom, sb, sa, k - nva, fr.R_ba, fr.t_ba, fr.R_ab, qb, qa, xa, blend)
         out.key = KEY_VB + k - nva
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
@@ -346,20 +366,16 @@ def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, R_ab: w
     eb = ke - ea * neb
     eva = geom.edge_v[geom.edge_start[sa] + ea]
     va0 = geom.vert_start[sa]
-    a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-    a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, R_ba, t_ba, xa, qa, xb, qb, blend)
+    a0 = wp.quat_rotate(fr.R_ab, geom.vert[va0 + eva[0]]) + fr.t_ab
+    a1 = wp.quat_rotate(fr.R_ab, geom.vert[va0 + eva[1]]) + fr.t_ab
+    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, fr.R_ba, fr.t_ba, xa, qa, xb, qb, blend)
 
 
 @wp.func
 def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
                 qb: wp.quatd, blend: wp.float64) -> SubGeometry:
     """Sub-contact k of the pair (A, B) at poses (xa, qa), (xb, qb) (world frame)."""
-    R_ab = wp.quat_inverse(qb) * qa  # A frame -> B frame
-    t_ab = wp.quat_rotate_inv(qb, xa - xb)
-    R_ba = wp.quat_inverse(R_ab)
-    t_ba = wp.quat_rotate_inv(qa, xb - xa)
-    return sub_contact_in_frames(geom, sa, sb, k, R_ab, t_ab, R_ba, t_ba, xa, qa, xb, qb, blend)
+    return sub_contact_in_frames(geom, sa, sb, k, pair_frames(xa, qa, xb, qb), xa, qa, xb, qb, blend)
 
 
 @wp.func
@@ -480,10 +496,7 @@ def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pa
     qa = bodies.q[a]
     qb = bodies.q[b]
     gap = geom.radius[sa] + geom.radius[sb]
-    R_ab = wp.quat_inverse(qb) * qa
-    t_ab = wp.quat_rotate_inv(qb, xa - xb)
-    R_ba = wp.quat_inverse(R_ab)
-    t_ba = wp.quat_rotate_inv(qa, xb - xa)
+    fr = pair_frames(xa, qa, xb, qb)
 
     va = bodies.v[a]
     vb = bodies.v[b]
@@ -512,8 +525,8 @@ def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pa
     overflow = int(0)
 
     # which features can touch: outside masks of both vertex sets, then candidate edges as bits
-    mask_a = outside_masks(geom, sa, sb, R_ab, t_ab, gap)
-    mask_b = outside_masks(geom, sb, sa, R_ba, t_ba, gap)
+    mask_a = outside_masks(geom, sa, sb, fr.R_ab, fr.t_ab, gap)
+    mask_b = outside_masks(geom, sb, sa, fr.R_ba, fr.t_ba, gap)
     nva = geom.vert_count[sa]
     nvab = nva + geom.vert_count[sb]
     nea = geom.edge_count[sa]
@@ -522,11 +535,11 @@ def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pa
     reach_b = geom.bound[sb] - geom.radius[sb] + gap
     bits_a = wp.uint64(0)
     for e in range(wp.min(nea, EDGE_BITS)):
-        if a_edge_candidate(geom, sa, e, R_ab, t_ab, reach_b):
+        if a_edge_candidate(geom, sa, e, fr.R_ab, fr.t_ab, reach_b):
             bits_a = bits_a | (wp.uint64(1) << wp.uint64(e))
     bits_b = wp.uint64(0)
     for e in range(wp.min(neb, EDGE_BITS)):
-        if b_edge_candidate(geom, sb, e, mask_b, t_ab, reach_a):
+        if b_edge_candidate(geom, sb, e, mask_b, fr.t_ab, reach_a):
             bits_b = bits_b | (wp.uint64(1) << wp.uint64(e))
     n_feat = nvab + nea * neb
     if (bits_a == wp.uint64(0) and nea <= EDGE_BITS) or (bits_b == wp.uint64(0) and neb <= EDGE_BITS):
@@ -547,17 +560,17 @@ def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pa
             if ea < EDGE_BITS:
                 near_a = has_bit(bits_a, ea)
             else:
-                near_a = a_edge_candidate(geom, sa, ea, R_ab, t_ab, reach_b)
+                near_a = a_edge_candidate(geom, sa, ea, fr.R_ab, fr.t_ab, reach_b)
             if not near_a:
                 nxt = nvab + (ea + 1) * neb  # skip the rest of A's edge ea
             elif eb < EDGE_BITS:
                 cand = has_bit(bits_b, eb)
             else:
-                cand = b_edge_candidate(geom, sb, eb, mask_b, t_ab, reach_a)
+                cand = b_edge_candidate(geom, sb, eb, mask_b, fr.t_ab, reach_a)
         g = SubGeometry()
         g.valid = 0
         if cand:
-            g = sub_contact_in_frames(geom, sa, sb, k, R_ab, t_ab, R_ba, t_ba, xa, qa, xb, qb, law.blend)
+            g = sub_contact_in_frames(geom, sa, sb, k, fr, xa, qa, xb, qb, law.blend)
         if g.valid == 1:
             c = g.c
             v_rel = (vb + wp.cross(wb, c - xb)) - (va + wp.cross(wa, c - xa))

@@ -4,7 +4,7 @@ axis), and queues the rest for the contact kernel, so that its threads all carry
 touch (full warps on a GPU)."""
 import warp as wp
 
-from .contact import Bodies, History, PairList, SlotList
+from .contact import Bodies, History, PairList, SlotList, pair_frames
 from .geometry import F0, ShapeGeometry
 from .narrow_phase import separated
 
@@ -44,9 +44,9 @@ def cull_pairs(
     qa = bodies.q[a]
     qb = bodies.q[b]
     gap = geom.radius[sa] + geom.radius[sb]
-    R_ab = wp.quat_inverse(qb) * qa
-    if separated(geom, sa, sb, R_ab, wp.quat_rotate_inv(qb, xa - xb), gap):
+    fr = pair_frames(xa, qa, xb, qb)
+    if separated(geom, sa, sb, fr.R_ab, fr.t_ab, gap):
         return
-    if separated(geom, sb, sa, wp.quat_inverse(R_ab), wp.quat_rotate_inv(qa, xb - xa), gap):
+    if separated(geom, sb, sa, fr.R_ba, fr.t_ba, gap):
         return
     touching.slot[wp.atomic_add(touching.n, 0, 1)] = slot

@@ -7,7 +7,9 @@ weight alone for edge pairs. Here ∇w is recomputed by central differences of `
 .weight` over the 12 rigid degrees of freedom, on the random pairs of test_detection (every kind
 of closest feature, separations around contact). A dropped or mis-signed term (say the rotation
 of P's edge, or the slide of n along an edge) gives O(1) errors on a large share of the
-sub-contacts; the differences themselves are good to ~1e-8 (step 1e-7 of the body size, float64).
+sub-contacts. The differences are taken at two steps (1e-7 and 1e-8 of the body sizes); the few
+sub-contacts where the two disagree sit within a step of a kink of the weight (a closest point
+reaching a segment end, a change of validity) and are excluded, counted and bounded.
 """
 from __future__ import annotations
 
@@ -31,7 +33,8 @@ DEEP = 0.9  # δ/(r_A + r_B) above which the vertex gradient is floored on purpo
 @wp.func
 def weight_at(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
               blend: wp.float64) -> wp.float64:
-    """The weight, or -1e9 where the sub-contact is not valid (a kink: the step crossed its edge)."""
+    """The weight, or -1e9 where the sub-contact is not valid (so a step across its edge shows as
+    unconverged differences)."""
     g = sub_contact(geom, sa, sb, k, xa, qa, xb, qb, blend)
     if g.valid == 0:
         return wp.float64(-1.0e9)
@@ -63,41 +66,64 @@ def gradient_errors(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, a_ids:
     la = geom.bound[sa]
     lb = geom.bound[sb]
     h = wp.float64(1.0e-7) * (la + lb)
-    # the 24 perturbed poses in one loop (one call site: the sub-contact is inlined once)
+    # the 24 perturbed poses at two steps, h and h/10, in one loop (one call site: the sub-contact
+    # is compiled once); where the two disagree the weight is not smooth within the step (a change
+    # of closest point or of validity) and differences are no gradient there
     grad = vec_grad()
-    for m in range(24):
-        slot = m / 2  # 0-2 x_A, 3-5 x_B, 6-8 θ_A, 9-11 θ_B
+    fine = vec_grad()
+    for m in range(48):
+        slot = (m % 24) / 2  # 0-2 x_A, 3-5 x_B, 6-8 θ_A, 9-11 θ_B
         sign = wp.float64(1.0) - wp.float64(2.0) * wp.float64(m % 2)
+        hs = h
+        if m >= 24:
+            hs = wp.float64(0.1) * h
         e = wp.vec3d(F0, F0, F0)
         e[slot % 3] = F1
         pxa = xa
         pxb = xb
         pqa = qa
         pqb = qb
-        step = h
+        step = hs
         if slot < 3:
-            pxa = xa + sign * h * e
+            pxa = xa + sign * hs * e
         elif slot < 6:
-            pxb = xb + sign * h * e
+            pxb = xb + sign * hs * e
         elif slot < 9:
-            step = h / la
+            step = hs / la
             pqa = wp.quat_from_axis_angle(e, sign * step) * qa
         else:
-            step = h / lb
+            step = hs / lb
             pqb = wp.quat_from_axis_angle(e, sign * step) * qb
-        grad[slot] = grad[slot] + sign * weight_at(geom, sa, sb, k, pxa, pqa, pxb, pqb, law.blend) / (
-            wp.float64(2.0) * step)
-    dxa = wp.vec3d(grad[0], grad[1], grad[2])
-    dxb = wp.vec3d(grad[3], grad[4], grad[5])
-    dta = wp.vec3d(grad[6], grad[7], grad[8])
-    dtb = wp.vec3d(grad[9], grad[10], grad[11])
+        d = sign * weight_at(geom, sa, sb, k, pxa, pqa, pxb, pqb, law.blend) / (wp.float64(2.0) * step)
+        if m < 24:
+            grad[slot] = grad[slot] + d
+        else:
+            fine[slot] = fine[slot] + d
     # torques per unit length of the body, so that every slot weighs like a force
-    scale = wp.length(dxa) + wp.length(dxb) + wp.length(dta) / la + wp.length(dtb) / lb
-    diff = (wp.length(g.dw_xa - dxa) + wp.length(g.dw_xb - dxb) + wp.length(g.dw_ta - dta) / la
-            + wp.length(g.dw_tb - dtb) / lb)
-    err[i, k] = diff / wp.max(scale, wp.float64(1.0e-300))
-    if scale > wp.float64(1.0e6) / h:  # a difference spans a switch of validity: no gradient there
-        err[i, k] = wp.float64(-2.0)
+    scale = F0
+    diff = F0
+    spread = F0
+    for c in range(12):
+        w = F1
+        if c >= 9:
+            w = lb
+        elif c >= 6:
+            w = la
+        scale += wp.abs(grad[c]) / w
+        spread += wp.abs(grad[c] - fine[c]) / w
+    dw = vec_grad(g.dw_xa[0], g.dw_xa[1], g.dw_xa[2], g.dw_xb[0], g.dw_xb[1], g.dw_xb[2],
+                  g.dw_ta[0], g.dw_ta[1], g.dw_ta[2], g.dw_tb[0], g.dw_tb[1], g.dw_tb[2])
+    for c in range(12):
+        w = F1
+        if c >= 9:
+            w = lb
+        elif c >= 6:
+            w = la
+        diff += wp.abs(dw[c] - grad[c]) / w
+    scale = wp.max(scale, wp.float64(1.0e-300))
+    err[i, k] = diff / scale
+    if spread > wp.float64(1.0e-4) * scale:
+        err[i, k] = wp.float64(-2.0)  # not converged: excluded, and counted
 
 
 def test_weight_gradients_match_differences(device):
@@ -113,14 +139,12 @@ def test_weight_gradients_match_differences(device):
     e, fam = err.numpy(), family.numpy()
     for name, f in (("vertex", 0), ("edge pair", 1)):
         v = e[(fam == f) & (e >= 0)]
-        p50, p95, p99 = np.percentile(v, [50, 95, 99])
-        print(f"{name}: {len(v)} blended sub-contacts, relative error median {p50:.2e}, 95% {p95:.2e}, "
-              f"99% {p99:.2e}, max {v.max():.2e}")
+        rough = int(((fam == f) & (e == -2.0)).sum())
+        p50, p99 = np.percentile(v, [50, 99])
+        print(f"{name}: {len(v)} blended sub-contacts, relative error median {p50:.2e}, 99% {p99:.2e}, "
+              f"max {v.max():.2e}; {rough} where differences at h and h/10 disagree (excluded)")
         assert len(v) >= 300, f"too few blended {name} sub-contacts ({len(v)}) to test"
-        # median: difference noise (measured 1e-9 vertex, 1e-8 edge pairs). Tails: vertex 99 % at
-        # 9e-7 (a few within a step of the max in the support margin). Edge pairs: 3 % above 1e-4,
-        # where an end margin's unit(q - v) has |q - v| (the base gap at a segment end) near zero,
-        # so both difference schemes lose their accuracy (the large hand-over force that
-        # test_detection's HANDOVER_FORCE describes).
-        assert p50 < 1e-6, f"{name} weight gradient disagrees with differences"
-        assert (p99 if f == 0 else p95) < 1e-4, f"{name} weight gradient disagrees with differences in the tail"
+        # the excluded ones sit within a step of a kink of the weight: they must stay rare
+        assert rough <= 0.05 * (len(v) + rough), f"{rough} {name} sub-contacts with unconverged differences"
+        # median: difference noise; 99 %: a wrong or missing term gives O(1) on most sub-contacts
+        assert p50 < 1e-6 and p99 < 1e-4, f"{name} weight gradient disagrees with differences"
