@@ -10,7 +10,8 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
   rebuilds included as they fall due (device-side decision);
 - step_direct: the same steps launched one by one from Python (the baseline of this run);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
-  forces, integration, bookkeeping (force zeroing and the rebuild check);
+  forces, integration, bookkeeping (force zeroing and the rebuild check); on CUDA also the contact
+  phase per kernel (median per launch, from CUDA events: `contact_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
   `escaped`, the grains whose COM left the box.
@@ -99,6 +100,14 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
+    if wp.get_device(device).is_cuda:  # per kernel of the contact phase, from CUDA events [s per step]
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        for _ in range(reps):
+            c.contact(sim.bodies, sim.law)
+        kernels = {}
+        for t in wp.timing_end():
+            kernels.setdefault(t.name, []).append(1e-3 * t.elapsed)
+        res["contact_kernels_s"] = {k: float(np.median(v)) for k, v in kernels.items()}
 
     def integrate():
         for _ in range(reps):
@@ -158,6 +167,8 @@ def main() -> None:
         print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['graph_speedup_vs_direct']:>12.2f} "
               f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} {1e3 * r['phase_integrate_s']:>9.3f} "
               f"{1e3 * r['phase_bookkeeping_s']:>9.3f} {r['touching_pairs_per_body']:>10.2f}")
+        for name, t in r.get("contact_kernels_s", {}).items():
+            print(f"{'':>9} contact kernel {name}: {1e3 * t:.3f} ms")
 
 
 if __name__ == "__main__":

@@ -89,7 +89,8 @@ def kinetic_energy(model, state) -> float:
 
 def contact_stats(sim: Simulator) -> dict:
     """Listed pairs, touching pairs (≥ 1 sub-contact; each pair once, walls included), touching
-    pairs per dynamic body and sub-contacts per touching pair, from ONE extra direct step with
+    pairs per dynamic body, sub-contacts per touching pair and candidate features listed per body
+    (the fill of the sub-contact list, against its *_candidates_per_body), from ONE extra direct step with
     the narrow-phase diagnostics on. Leaves the simulator one step further (odd parity): call last."""
     c = sim.collision
     c.enable_diagnostics()
@@ -98,9 +99,14 @@ def contact_stats(sim: Simulator) -> dict:
     count = c.diag.count.numpy()
     touching = count > 0
     n_dyn = int((sim.model.body_kind == 0).sum())
-    return dict(pairs=int(c.pairs.count.numpy().sum()), touching_pairs=int(touching.sum()),
-                touching_pairs_per_body=float(touching.sum() / n_dyn),
-                sub_contacts_per_touching_pair=float(count[touching].mean()) if touching.any() else 0.0)
+    out = dict(pairs=int(c.pairs.count.numpy().sum()), touching_pairs=int(touching.sum()),
+               touching_pairs_per_body=float(touching.sum() / n_dyn),
+               sub_contacts_per_touching_pair=float(count[touching].mean()) if touching.any() else 0.0)
+    used = c.hist[c.parity].used.numpy()  # candidate features listed by that step: vertex, edge pairs
+    if len(used) == 2:  # (revisions before the per-feature kernels kept one history count)
+        out.update(vertex_candidates_per_body=float(used[0] / sim.model.n_bodies),
+                   edge_candidates_per_body=float(used[1] / sim.model.n_bodies))
+    return out
 
 
 def seam_report(tile: dict) -> dict:

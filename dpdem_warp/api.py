@@ -330,7 +330,7 @@ class Scene:
 
     def simulator(self, device: str = "cpu", **kwargs):
         """A Simulator of the scene; kwargs go to Simulator (dt, dt_factor, reference_speed, skin,
-        rebuild_interval, max_pairs_per_body, history_per_body, block_steps, ...)."""
+        rebuild_interval, max_pairs_per_body, vertex_candidates_per_body, block_steps, ...)."""
         from .simulator import Simulator
 
         model, state, phases = self.build(device)

@@ -8,7 +8,9 @@ import numpy as np
 import warp as wp
 
 from .kernels import broad_phase as bp
-from .kernels.contact import N_ERR, Diagnostics, History, PairList, SlotList, contact_forces
+from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
+                               edge_contact_forces, vertex_contact_forces)
+from .kernels.contact_candidates import list_sub_contacts
 from .kernels.pair_cull import cull_pairs
 
 
@@ -17,12 +19,14 @@ class CollisionPipeline:
 
     skin: margin added to bounding spheres when listing pairs [m]; rebuild_interval: steps between
     list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
-    per body; history_per_body: tangential-history pool entries per body (pool = N × this).
+    per body; vertex_candidates_per_body, edge_candidates_per_body: entries per body of the
+    per-step sub-contact list (it holds the tangential history too; pool = N × each, per family).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     """
 
     def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
-                 history_per_body: int = 16, large_factor: float = 4.0):
+                 vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32,
+                 large_factor: float = 4.0):
         self.model = model
         dev = model.device
         n = model.n_bodies
@@ -58,16 +62,21 @@ class CollisionPipeline:
             return p
 
         self.pairs, self.pairs_new = pairlist(), pairlist()
-        cap = max(64, int(history_per_body) * n)
+        v_cap = max(64, int(vertex_candidates_per_body) * n)
+        e_cap = max(64, int(edge_candidates_per_body) * n)
+        self.capacity = {"vertex": v_cap, "edge": e_cap}
 
-        def history():
+        def history(pool: bool = True):
             h = History()
-            h.start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
-            h.count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
-            h.key = wp.zeros(cap, dtype=wp.int32, device=dev)
-            h.slip = wp.zeros(cap, dtype=wp.vec3d, device=dev)
-            h.used = wp.zeros(1, dtype=wp.int32, device=dev)
+            for name in ("v_start", "v_count", "e_start", "e_count"):
+                setattr(h, name, wp.zeros(n * self.M, dtype=wp.int32, device=dev))
             h.stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
+            size = v_cap + e_cap if pool else 1
+            h.slot = wp.zeros(size, dtype=wp.int32, device=dev)
+            h.feature = wp.zeros(size, dtype=wp.int32, device=dev)
+            h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
+            h.used = wp.zeros(2, dtype=wp.int32, device=dev)
+            h.v_cap = v_cap
             return h
 
         self.hist = [history(), history()]
@@ -79,18 +88,19 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
-        # pair kernels loop over slots (grid stride): a fixed launch whatever the pair count
-        self.max_blocks = 8 * wp.get_device(dev).sm_count if wp.get_device(dev).is_cuda else 0
-        self.tmp_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
-        self.tmp_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
-        self.tmp_stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
+        # the per-step pair and sub-contact kernels are fixed launches of `workers` threads that loop
+        # over their lists (capturable whatever the counts): enough to fill a GPU; one on CPU, where
+        # every thread of a launch copies the kernel's struct arguments
+        d = wp.get_device(dev)
+        self.workers = 8 * d.sm_count * 256 if d.is_cuda else 1
+        self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.x_ref = wp.zeros_like(state.x)
         self.q_ref = wp.zeros_like(state.q)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
         self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
+        self.diagnostics_on = False
         self.diag = Diagnostics()
-        self.diag.on = 0
         self.diag.count = wp.zeros(1, dtype=wp.int32, device=dev)
         self.diag.depth = wp.zeros(1, dtype=wp.float64, device=dev)
         self.diag.normal = wp.zeros(1, dtype=wp.vec3d, device=dev)
@@ -112,7 +122,7 @@ class CollisionPipeline:
         """Per-slot narrow-phase output (count, deepest overlap, its normal, elastic energy) after each step."""
         n = self.model.n_bodies * self.M
         dev = self.model.device
-        self.diag.on = 1
+        self.diagnostics_on = True
         self.diag.count = wp.zeros(n, dtype=wp.int32, device=dev)
         self.diag.depth = wp.zeros(n, dtype=wp.float64, device=dev)
         self.diag.normal = wp.zeros(n, dtype=wp.vec3d, device=dev)
@@ -127,11 +137,9 @@ class CollisionPipeline:
                                       self.small_bound_max, self.skin, self.adjacency, self.pairs_new, self.errors],
                   device=dev)
         h = self.hist[self.parity]
-        wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h.start, h.count, h.stiff,
-                                                 self.tmp_start, self.tmp_count, self.tmp_stiff], device=dev)
-        wp.copy(h.start, self.tmp_start)
-        wp.copy(h.count, self.tmp_count)
-        wp.copy(h.stiff, self.tmp_stiff)
+        wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h, self.carried], device=dev)
+        for name in ("v_start", "v_count", "e_start", "e_count", "stiff"):
+            wp.copy(getattr(h, name), getattr(self.carried, name))
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
         self.relist()
@@ -158,21 +166,41 @@ class CollisionPipeline:
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers."""
         dev = self.model.device
+        geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         h_out.used.zero_()
         self.touching.n.zero_()
-        if self.diag.on == 1:
+        pairs = self.model.n_bodies * self.M
+
+        def launch(kernel, capacity, args):
+            w = min(capacity, self.workers)
+            wp.launch(kernel, w, [*args, w], device=dev)
+
+        launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, self.bond_intact, h_out, self.touching])
+        launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, h_out, self.errors])
+        launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+        if self.diagnostics_on:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
-        dim = self.model.n_bodies * self.M
-        wp.launch(cull_pairs, dim, [self.model.geometry, bodies, self.pairs, self.listed, self.bond_intact, h_out,
-                                    self.touching], device=dev, max_blocks=self.max_blocks)
-        wp.launch(contact_forces, dim, [self.model.geometry, bodies, law, self.pairs, self.touching, h_in, h_out,
-                                        self.errors, self.diag], device=dev, max_blocks=self.max_blocks)
+            launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
         self.parity = 1 - self.parity
+
+    def slot_history(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
+        """(features, slips) listed for a pair slot by the last contact pass (host copy, by feature)."""
+        h = self.hist[self.parity]
+        feat, slip = [], []
+        for s, c in ((h.v_start, h.v_count), (h.e_start, h.e_count)):
+            start, count = int(s.numpy()[slot]), int(c.numpy()[slot])
+            feat.append(h.feature.numpy()[start:start + count])
+            slip.append(h.slip.numpy()[start:start + count])
+        feat, slip = np.concatenate(feat), np.concatenate(slip)
+        order = np.argsort(feat)
+        return feat[order].copy(), slip[order].copy()
 
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M
-        cap = self.hist[0].key.shape[0]
-        # two pair lists, two history buffers, the carry scratch, the two slot lists, x_ref and q_ref
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 16 + cap * 28) + n * M * 16 + 2 * n * M * 4 + n * 56)
+        cap = self.hist[0].slot.shape[0]
+        # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
+        # slip), the carry scratch, the two slot lists, x_ref and q_ref
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 32) + n * M * 24 + 2 * n * M * 4 + n * 56)

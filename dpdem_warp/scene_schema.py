@@ -45,7 +45,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "skin": Key((int, float), None, "m", ">= 0", "pair-list margin (default 0.2 × largest element radius)", nonneg),
         "rebuild_interval": Key(int, 20, "steps", ">= 1", "steps between pair-list rebuilds", lambda v: v >= 1),
         "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
-        "history_per_body": Key(int, 16, "", ">= 1", "tangential-history entries per body", lambda v: v >= 1),
+        "vertex_candidates_per_body": Key(int, 32, "", ">= 1", "vertex sub-contact list entries per body (they "
+                                          "hold the tangential history)", lambda v: v >= 1),
+        "edge_candidates_per_body": Key(int, 32, "", ">= 1", "edge-pair sub-contact list entries per body",
+                                        lambda v: v >= 1),
     },
     "materials": {
         "name": Key(str, REQUIRED, "", "text", "material name"),

@@ -32,7 +32,7 @@ class Simulator:
     def __init__(self, model, state, dt: float | None = None, dt_factor: float = 0.1,
                  reference_speed: float | None = None, calibration_speed: float | None = None,
                  skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
-                 history_per_body: int = 16, blend: float = 0.1,
+                 vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
                  phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
         self.model, self.state = model, state
         self.device = model.device
@@ -51,7 +51,7 @@ class Simulator:
         small = model.bounds[model.bounds <= 4.0 * np.median(model.bounds)]
         self.skin = float(skin if skin is not None else 0.2 * small.max())
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
-                                           history_per_body)
+                                           vertex_candidates_per_body, edge_candidates_per_body)
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
@@ -143,7 +143,7 @@ class Simulator:
         for name in ("count", "other", "bond"):
             out[f"contact/pairs/{name}"] = getattr(c.pairs, name)
         for side, h in enumerate(c.hist):
-            for name in ("start", "count", "key", "slip", "used", "stiff"):
+            for name in ("v_start", "v_count", "e_start", "e_count", "stiff", "slot", "feature", "slip", "used"):
                 out[f"contact/history{side}/{name}"] = getattr(h, name)
         out["contact/x_ref"], out["contact/q_ref"] = c.x_ref, c.q_ref
         out["contact/steps_since"] = c.steps_since
@@ -187,12 +187,12 @@ class Simulator:
         if e[kc.ERR_PAIR_OVERFLOW]:
             raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
                                   f"more than max_pairs_per_body={self.collision.M}; raise it")
-        if e[kc.ERR_SUB_OVERFLOW]:
-            raise SimulationError(f"a pair carried more than {kc.MAX_SUB} sub-contacts in one step "
-                                  "(kernels/contact.py MAX_SUB)")
-        if e[kc.ERR_POOL_OVERFLOW]:
-            raise SimulationError("tangential-history pool overflow: raise history_per_body "
-                                  f"(now {self.collision.hist[0].key.shape[0] // max(1, self.model.n_bodies)})")
+        for bit, family in ((1, "vertex"), (2, "edge")):
+            if e[kc.ERR_POOL_OVERFLOW] & bit:
+                cap = self.collision.capacity[family]
+                raise SimulationError(f"sub-contact list overflow ({family} family, {cap} entries): raise "
+                                      f"{family}_candidates_per_body (now {cap // max(1, self.model.n_bodies)}, "
+                                      ">= 1)")
         for p in self.phases:  # e.g. a full breakage log, even when nobody drains it
             if hasattr(p, "check"):
                 p.check(self)

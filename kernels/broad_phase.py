@@ -7,7 +7,7 @@ with an oriented box in their own frame. Body i's pairs sit in slots i*M .. i*M+
 """
 import warp as wp
 
-from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, PairList, SlotList
+from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, History, PairList, SlotList
 from .geometry import F0, ShapeGeometry
 
 wp.set_module_options({"enable_backward": False})
@@ -116,32 +116,27 @@ def build_pairs(
 
 
 @wp.kernel
-def carry_history(
-    old_pairs: PairList,
-    new_pairs: PairList,
-    old_start: wp.array(dtype=wp.int32),
-    old_count: wp.array(dtype=wp.int32),
-    old_stiff: wp.array(dtype=wp.float64),
-    new_start: wp.array(dtype=wp.int32),
-    new_count: wp.array(dtype=wp.int32),
-    new_stiff: wp.array(dtype=wp.float64),
-):
-    """Thread per new slot: point the pair at its tangential history under the old list, if any,
-    so that history survives rebuilds (the pool entries themselves stay where they are)."""
+def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carried: History):
+    """Thread per new slot: point the pair at its sub-contact list under the old pair list, if any,
+    so that tangential history survives rebuilds (the pool entries themselves stay where they are;
+    `carried` holds only the per-slot arrays)."""
     s = wp.tid()
     M = new_pairs.max_per_body
     i = s / M
-    new_count[s] = 0
-    new_stiff[s] = F0
+    carried.v_count[s] = 0
+    carried.e_count[s] = 0
+    carried.stiff[s] = F0
     if s - i * M >= new_pairs.count[i]:
         return
     j = new_pairs.other[s]
     for k in range(old_pairs.count[i]):
         o = i * M + k
         if old_pairs.other[o] == j:
-            new_start[s] = old_start[o]
-            new_count[s] = old_count[o]
-            new_stiff[s] = old_stiff[o]
+            carried.v_start[s] = old.v_start[o]
+            carried.v_count[s] = old.v_count[o]
+            carried.e_start[s] = old.e_start[o]
+            carried.e_count[s] = old.e_count[o]
+            carried.stiff[s] = old.stiff[o]
 
 
 @wp.kernel

@@ -1,4 +1,4 @@
-"""Contact forces between dilated polyhedra: one thread per potential pair (SPEC §3).
+"""Contact forces between dilated polyhedra: one thread per candidate sub-contact (SPEC §3).
 
 Per sub-contact (see narrow_phase): Hertz normal force with overlap-rate damping
 ``F_n = k_n δ^1.5 + C_n δ^0.5 δ̇`` (clamped ≥ 0), ``k_n = 4/3 E* sqrt(R*)``,
@@ -7,28 +7,26 @@ mapping on the host (dpdem_warp.materials); tangential spring ``F_s* = -k_s |δ_
 ``k_s = r_sn k_n``, plus tangential damping ``-r_sn C_n δ^0.5 v_t`` (a deliberate addition: without it
 a sticking contact oscillates forever), capped by Coulomb ``μ F_n`` (δ_s rescaled to the cap on slip).
 
-Tangential history lives in a double-buffered pool: the pair thread reads its entries of the
-previous step (``hist_in``), keyed by feature, and writes the surviving ones to ``hist_out``.
-Forces are summed per pair in registers, then added to both bodies with atomics.
+Per step: the cull (pair_cull) keeps the pairs that may touch; contact_candidates lists, per
+pair, the features that may touch (vertex sub-contacts and edge pairs, in two families); then one
+thread per listed feature evaluates it (vertex_contact_forces, edge_contact_forces) and adds its
+force and torque to both bodies with atomics. Spreading a pair's features over threads keeps the
+threads of a GPU warp on the same short path instead of one thread looping over every feature of
+its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
+next step looks it up by feature in the previous step's list (``hist_in``).
 """
 import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
-from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, vec_mask, outside_masks, vertex_mask, vertex_vs_polyhedron
+from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
 
-MAX_SUB = 16  # sub-contacts one pair may carry in one step (overflow raises on the host)
-KEY_VB = wp.constant(1 << 12)  # key offset of B's vertices; edge pairs use 2*KEY_VB + ea*KEY_VB + eb
-vec_sub_i = wp.types.vector(length=MAX_SUB, dtype=wp.int32)
-vec_sub_d = wp.types.vector(length=MAX_SUB, dtype=wp.float64)
-
 ERR_PAIR_OVERFLOW = 0
-ERR_SUB_OVERFLOW = 1
-ERR_POOL_OVERFLOW = 2
-ERR_NAN_BODY = 3
-ERR_NAN_STEP = 4
-N_ERR = 5
+ERR_POOL_OVERFLOW = 1  # bit 1: vertex family, bit 2: edge family
+ERR_NAN_BODY = 2
+ERR_NAN_STEP = 3
+N_ERR = 4
 
 FLAG_DYNAMIC = wp.constant(0)
 FLAG_FIXED = wp.constant(1)
@@ -84,21 +82,29 @@ class SlotList:
 
 @wp.struct
 class History:
-    """One side of the double-buffered tangential-history pool."""
+    """One side of the double-buffered sub-contact list, which is also the tangential history.
 
-    start: wp.array(dtype=wp.int32)  # per pair slot: first entry in the pool
-    count: wp.array(dtype=wp.int32)  # per pair slot: number of entries
-    key: wp.array(dtype=wp.int32)  # feature key of the sub-contact
-    slip: wp.array(dtype=wp.vec3d)  # tangential spring displacement δ_s, world frame [m]
-    used: wp.array(dtype=wp.int32)  # [1] entries allocated this step
-    stiff: wp.array(dtype=wp.float64)  # per pair slot: sum of w k_n over its sub-contacts [N/m^1.5]
+    Each step every pair left by the cull lists its candidate features (those that may touch) in
+    one pool: vertex sub-contacts in entries [0, v_cap), edge pairs in [v_cap, size); a pair's
+    entries of one family are contiguous. The force pass writes each entry's spring δ_s (zero where
+    the candidate did not touch); the next step finds it by (slot, feature)."""
+
+    v_start: wp.array(dtype=wp.int32)  # per pair slot: first vertex-family entry
+    v_count: wp.array(dtype=wp.int32)  # per pair slot: its number of vertex-family entries
+    e_start: wp.array(dtype=wp.int32)  # per pair slot: first edge-family entry
+    e_count: wp.array(dtype=wp.int32)
+    stiff: wp.array(dtype=wp.float64)  # per pair slot: sum of w k_n over its touching sub-contacts [N/m^1.5]
+    slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
+    feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
+    slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
+    used: wp.array(dtype=wp.int32)  # [2] entries listed this step: vertex family, edge family
+    v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 
 @wp.struct
 class Diagnostics:
-    """Optional per-slot narrow-phase output (tests, debugging); enabled when on == 1."""
+    """Optional per-slot narrow-phase output (tests, debugging): contact_diagnostics writes it."""
 
-    on: int
     count: wp.array(dtype=wp.int32)  # sub-contacts of the pair
     depth: wp.array(dtype=wp.float64)  # largest overlap δ [m]
     normal: wp.array(dtype=wp.vec3d)  # its normal, A -> B, world
@@ -110,7 +116,6 @@ class SubForce:
     f_visc: wp.vec3d  # damping + tangential force on B at the contact point, world [N]
     f_el: wp.float64  # elastic normal force magnitude w k_n δ^1.5 [N]
     slip: wp.vec3d  # updated δ_s [m]
-    energy: wp.float64  # elastic energy: 2/5 w k_n δ^2.5 + 2/5 k_s |δ_s|^2.5 [J]
 
 
 FOUR_THIRDS = wp.constant(wp.float64(4.0) / wp.float64(3.0))
@@ -124,7 +129,6 @@ class SubGeometry:
     """One sub-contact of a pair, from its feature index k (world frame; n from A to B)."""
 
     valid: int
-    key: int  # feature key (tangential history)
     delta: wp.float64  # overlap r_A + r_B - d [m]
     n: wp.vec3d
     c: wp.vec3d  # contact point: middle of the overlap [m]
@@ -152,30 +156,87 @@ def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blen
     return w * ramp(end_margin(b0, b1, a0, a1) / blend) * ramp(end_margin(b1, b0, a0, a1) / blend)
 
 
+@wp.struct
+class MarginWithGradient:
+    """end_margin m and its gradient over the four points it depends on (same frame) [1/m]."""
+
+    value: wp.float64
+    dv: wp.vec3d
+    du: wp.vec3d
+    ds0: wp.vec3d
+    ds1: wp.vec3d
+
+
 @wp.func
-def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64, h: wp.float64,
-                         end: int) -> wp.vec3d:
-    """∂w/∂(segment end `end`: 0 a0, 1 a1, 2 b0, 3 b1) of edge_end_weight, by central differences
-    with step h [m] (w depends on the four ends alone; same frame as the inputs) [1/m]."""
-    out = wp.vec3d(F0, F0, F0)
-    for i in range(3):
-        e = wp.vec3d(F0, F0, F0)
-        e[i] = h
-        up = wp.float64(0.0)
-        dn = wp.float64(0.0)
-        if end == 0:
-            up = edge_end_weight(a0 + e, a1, b0, b1, blend)
-            dn = edge_end_weight(a0 - e, a1, b0, b1, blend)
-        elif end == 1:
-            up = edge_end_weight(a0, a1 + e, b0, b1, blend)
-            dn = edge_end_weight(a0, a1 - e, b0, b1, blend)
-        elif end == 2:
-            up = edge_end_weight(a0, a1, b0 + e, b1, blend)
-            dn = edge_end_weight(a0, a1, b0 - e, b1, blend)
-        else:
-            up = edge_end_weight(a0, a1, b0, b1 + e, blend)
-            dn = edge_end_weight(a0, a1, b0, b1 - e, blend)
-        out[i] = (up - dn) / (wp.float64(2.0) * h)
+def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) -> MarginWithGradient:
+    """m = û·ŵ with U = u − v, W = q − v, q the point of segment s closest to v: dm = gUᵀdU + gWᵀdW,
+    gU = (ŵ − m û)/|U|, gW = (û − m ŵ)/|W|; q = s0 + τ e (e = s1 − s0, τ = (v − s0)·e/e·e) moves
+    with v, s0 and s1 while τ is inside (0, 1), and is an end of s otherwise."""
+    out = MarginWithGradient()
+    e = s1 - s0
+    ee = wp.dot(e, e)
+    tau = wp.dot(v - s0, e) / ee
+    t = wp.clamp(tau, F0, F1)
+    U = u - v
+    W = s0 + t * e - v
+    lu = wp.length(U)
+    lw = wp.max(wp.length(W), wp.float64(1.0e-300))
+    uh = U / lu
+    wh = W / lw
+    m = wp.dot(uh, wh)
+    gu = (wh - m * uh) / lu
+    gw = (uh - m * wh) / lw
+    zero = wp.vec3d(F0, F0, F0)
+    out.value = m
+    out.du = gu
+    out.dv = -gu - gw
+    out.ds0 = zero
+    out.ds1 = zero
+    if tau <= F0:
+        out.ds0 = gw
+    elif tau >= F1:
+        out.ds1 = gw
+    else:
+        c = wp.dot(gw, e) / ee
+        r = c * (v - s0) - wp.float64(2.0) * c * tau * e
+        out.dv = out.dv + c * e
+        out.ds0 = (F1 - tau) * gw - c * e - r
+        out.ds1 = tau * gw + r
+    return out
+
+
+@wp.struct
+class EndWeightGradient:
+    """∂w/∂(segment ends) of edge_end_weight, in the frame of the ends [1/m]."""
+
+    a0: wp.vec3d
+    a1: wp.vec3d
+    b0: wp.vec3d
+    b1: wp.vec3d
+
+
+@wp.func
+def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
+                         blend: wp.float64) -> EndWeightGradient:
+    """Product rule over the four end margins of edge_end_weight (exact away from the kinks of the
+    closest-point clamp)."""
+    m1 = end_margin_gradient(a0, a1, b0, b1)
+    m2 = end_margin_gradient(a1, a0, b0, b1)
+    m3 = end_margin_gradient(b0, b1, a0, a1)
+    m4 = end_margin_gradient(b1, b0, a0, a1)
+    r1 = ramp(m1.value / blend)
+    r2 = ramp(m2.value / blend)
+    r3 = ramp(m3.value / blend)
+    r4 = ramp(m4.value / blend)
+    c1 = ramp_slope(m1.value / blend) / blend * r2 * r3 * r4
+    c2 = ramp_slope(m2.value / blend) / blend * r1 * r3 * r4
+    c3 = ramp_slope(m3.value / blend) / blend * r1 * r2 * r4
+    c4 = ramp_slope(m4.value / blend) / blend * r1 * r2 * r3
+    out = EndWeightGradient()
+    out.a0 = c1 * m1.dv + c2 * m2.du + c3 * m3.ds0 + c4 * m4.ds0
+    out.a1 = c1 * m1.du + c2 * m2.dv + c3 * m3.ds1 + c4 * m4.ds1
+    out.b0 = c1 * m1.ds0 + c2 * m2.ds0 + c3 * m3.dv + c4 * m4.du
+    out.b1 = c1 * m1.ds1 + c2 * m2.ds1 + c3 * m3.du + c4 * m4.dv
     return out
 
 
@@ -186,12 +247,11 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     """Edge ea of A (ends a0, a1 given in B's frame) against edge eb of B, by the crossing point on
     B's edge measured against P_A: its distance is continuous whether A's closest feature is edge
     a itself or one of a's two faces (an edge lying over a face and crossing its boundary), so no
-    normal-cone switch is needed. The end weight's gradient comes from differences of the weight
-    alone (it depends on the four segment ends), chained to the rigid motions of A and B."""
+    normal-cone switch is needed. The end weight depends on the four segment ends alone; its
+    gradient over them (edge_weight_gradient, analytic) is chained to the rigid motions of A and B."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
-    out.key = 2 * KEY_VB + ea * KEY_VB + eb
     ra = geom.radius[sa]
     rb = geom.radius[sb]
     gap = ra + rb
@@ -220,13 +280,11 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     out.c = wp.quat_rotate(qa, HALF * (q + ra * n_a + p - rb * n_a)) + xa
     out.valid = int(out.weight > F0)
     if out.weight > F0 and out.weight < F1:
-        # step: at 1e-7 of the body sizes 1 % of the gradients were off by > 1e-4 (not converged;
-        # tests/test_weight_gradient.py), at 1e-9 the 99th percentile is 3e-6
-        hx = wp.float64(1.0e-9) * (geom.bound[sa] + geom.bound[sb])
-        g0 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 0))
-        g1 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 1))
-        g2 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 2))
-        g3 = wp.quat_rotate(qb, edge_weight_gradient(a0, a1, b0, b1, blend, hx, 3))
+        grad = edge_weight_gradient(a0, a1, b0, b1, blend)
+        g0 = wp.quat_rotate(qb, grad.a0)
+        g1 = wp.quat_rotate(qb, grad.a1)
+        g2 = wp.quat_rotate(qb, grad.b0)
+        g3 = wp.quat_rotate(qb, grad.b1)
         xab = xb - xa  # A's edge ends about A's centre: rotate(qb, a) + xb - xa
         out.dw_xa = g0 + g1
         out.dw_ta = wp.cross(wp.quat_rotate(qb, a0) + xab, g0) + wp.cross(wp.quat_rotate(qb, a1) + xab, g1)
@@ -284,7 +342,6 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
-    out.key = kv
     rv = geom.radius[sv]
     rp = geom.radius[sp]
     gap = rv + rp
@@ -340,18 +397,73 @@ def pair_frames(xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd) -> PairF
     return out
 
 
+@wp.struct
+class PairPose:
+    """The two bodies of a pair (a = -1, b = -1 outside a pair list), their shapes, poses and frames."""
+
+    a: int
+    b: int
+    sa: int
+    sb: int
+    xa: wp.vec3d
+    qa: wp.quatd
+    xb: wp.vec3d
+    qb: wp.quatd
+    fr: PairFrames
+
+
 @wp.func
-def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, fr: PairFrames, xa: wp.vec3d, qa: wp.quatd,
-                          xb: wp.vec3d, qb: wp.quatd, blend: wp.float64) -> SubGeometry:
-    """Sub-contact k of the pair (A, B) given the relative frames fr: k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B against P_A;
-    else an edge pair (edge of A, edge of B) by its crossing point."""
-    nva = geom.vert_count[sa]
-    nvb = geom.vert_count[sb]
-    if k < nva:
-        return vertex_sub_contact(geom, sa, sb, k, fr.R_ab, fr.t_ab, fr.R_ba, qa, qb, xb, blend)
-    if k < nva + nvb:
-        out = vertex_sub_contact(geom, sb, sa, k - nva, fr.R_ba, fr.t_ba, fr.R_ab, qb, qa, xa, blend)
-        out.key = KEY_VB + k - nva
+def pose_of(sa: int, sb: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd) -> PairPose:
+    out = PairPose()
+    out.a = -1
+    out.b = -1
+    out.sa = sa
+    out.sb = sb
+    out.xa = xa
+    out.qa = qa
+    out.xb = xb
+    out.qb = qb
+    out.fr = pair_frames(xa, qa, xb, qb)
+    return out
+
+
+@wp.func
+def pair_pose(bodies: Bodies, pairs: PairList, slot: int) -> PairPose:
+    """Pose of the pair in this slot of the pair list."""
+    a = slot / pairs.max_per_body
+    b = pairs.other[slot]
+    out = pose_of(bodies.shape[a], bodies.shape[b], bodies.x[a], bodies.q[a], bodies.x[b], bodies.q[b])
+    out.a = a
+    out.b = b
+    return out
+
+
+@wp.func
+def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
+    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A."""
+    nva = geom.vert_count[p.sa]
+    on_a = k < nva
+    sv = p.sa
+    sp = p.sb
+    kv = k
+    R_vp = p.fr.R_ab
+    t_vp = p.fr.t_ab
+    R_pv = p.fr.R_ba
+    qv = p.qa
+    qp = p.qb
+    xp = p.xb
+    if not on_a:
+        sv = p.sb
+        sp = p.sa
+        kv = k - nva
+        R_vp = p.fr.R_ba
+        t_vp = p.fr.t_ba
+        R_pv = p.fr.R_ab
+        qv = p.qb
+        qp = p.qa
+        xp = p.xa
+    out = vertex_sub_contact(geom, sv, sp, kv, R_vp, t_vp, R_pv, qv, qp, xp, blend)
+    if not on_a:
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
         dw_t = out.dw_ta
@@ -359,23 +471,45 @@ def sub_contact_in_frames(geom: ShapeGeometry, sa: int, sb: int, k: int, fr: Pai
         out.dw_ta = out.dw_tb
         out.dw_xb = dw_x
         out.dw_tb = dw_t
-        return out
+    return out
+
+
+@wp.func
+def edge_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
+    """Feature k >= V_A + V_B: edge pair (ea, eb) = divmod(k - V_A - V_B, E_B), by its crossing point."""
+    sa = p.sa
+    sb = p.sb
     neb = geom.edge_count[sb]
-    ke = k - nva - nvb
+    ke = k - geom.vert_count[sa] - geom.vert_count[sb]
     ea = ke / neb
     eb = ke - ea * neb
     eva = geom.edge_v[geom.edge_start[sa] + ea]
     va0 = geom.vert_start[sa]
-    a0 = wp.quat_rotate(fr.R_ab, geom.vert[va0 + eva[0]]) + fr.t_ab
-    a1 = wp.quat_rotate(fr.R_ab, geom.vert[va0 + eva[1]]) + fr.t_ab
-    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, fr.R_ba, fr.t_ba, xa, qa, xb, qb, blend)
+    a0 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[0]]) + p.fr.t_ab
+    a1 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[1]]) + p.fr.t_ab
+    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, p.fr.R_ba, p.fr.t_ba, p.xa, p.qa, p.xb, p.qb, blend)
+
+
+@wp.func
+def feature_of_pose(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
+    """Sub-contact k of the pair: k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B
+    against P_A; else an edge pair (edge of A, edge of B)."""
+    if k < geom.vert_count[p.sa] + geom.vert_count[p.sb]:
+        return vertex_feature(geom, p, k, blend)
+    return edge_feature(geom, p, k, blend)
 
 
 @wp.func
 def sub_contact(geom: ShapeGeometry, sa: int, sb: int, k: int, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d,
                 qb: wp.quatd, blend: wp.float64) -> SubGeometry:
-    """Sub-contact k of the pair (A, B) at poses (xa, qa), (xb, qb) (world frame)."""
-    return sub_contact_in_frames(geom, sa, sb, k, pair_frames(xa, qa, xb, qb), xa, qa, xb, qb, blend)
+    """Sub-contact k of shapes (sa, sb) at poses (xa, qa), (xb, qb) (world frame)."""
+    return feature_of_pose(geom, pose_of(sa, sb, xa, qa, xb, qb), k, blend)
+
+
+@wp.func
+def hertz_stiffness(law: ContactLaw, mp: int, g: SubGeometry) -> wp.float64:
+    """Weighted Hertz stiffness w k_n = w 4/3 E* sqrt(R*) of a sub-contact [N/m^1.5]."""
+    return g.weight * FOUR_THIRDS * law.estar[mp] * wp.sqrt(g.rstar)
 
 
 @wp.func
@@ -388,11 +522,18 @@ def elastic_energy(estar: wp.float64, g: SubGeometry) -> wp.float64:
 
 
 @wp.func
-def find_slip(h: History, start: int, count: int, key: int) -> wp.vec3d:
-    """Previous-step δ_s of the sub-contact with this key (zero if it is new)."""
-    for k in range(count):
-        if h.key[start + k] == key:
-            return h.slip[start + k]
+def spring_energy(law: ContactLaw, mp: int, g: SubGeometry, slip: wp.vec3d) -> wp.float64:
+    """Energy 2/5 k_s |δ_s|^2.5 of the tangential spring, k_s = r_sn w k_n [J]."""
+    sl = wp.length(slip)
+    return TWO_FIFTHS * law.rsn[mp] * hertz_stiffness(law, mp, g) * sl * sl * wp.sqrt(sl)
+
+
+@wp.func
+def find_slip(h: History, start: int, count: int, feature: int) -> wp.vec3d:
+    """Previous-step δ_s of this feature among a pair's entries (zero if it was not listed)."""
+    for m in range(count):
+        if h.feature[start + m] == feature:
+            return h.slip[start + m]
     return wp.vec3d(F0, F0, F0)
 
 
@@ -405,7 +546,7 @@ def hertz_force(law: ContactLaw, mp: int, m_eff: wp.float64, k_pair: wp.float64,
     step's), so n parallel sub-contacts damp like one contact of stiffness K (restitution holds
     for a resting face as for a vertex)."""
     out = SubForce()
-    kn = g.weight * FOUR_THIRDS * law.estar[mp] * wp.sqrt(g.rstar)
+    kn = hertz_stiffness(law, mp, g)
     K = wp.max(k_pair, kn)
     cn = law.damp[mp] * kn * wp.pow(m_eff / K, TWO_FIFTHS)
     n = g.n
@@ -438,208 +579,118 @@ def hertz_force(law: ContactLaw, mp: int, m_eff: wp.float64, k_pair: wp.float64,
     out.f_visc = (fn - f_el) * n + ft
     out.f_el = f_el
     out.slip = slip
-    sl = wp.length(slip)
-    out.energy = TWO_FIFTHS * (kn * delta * delta * sq + ks * sl * sl * wp.sqrt(sl))
     return out
 
 
 @wp.func
-def edge_near(p0: wp.vec3d, p1: wp.vec3d, centre: wp.vec3d, reach: wp.float64) -> bool:
-    """True if segment p0p1 comes within reach of centre (same frame)."""
-    u = closest_on_segment(centre, p0, p1)
-    return wp.length(p0 + u * (p1 - p0) - centre) <= reach
+def material_pair(bodies: Bodies, law: ContactLaw, p: PairPose) -> int:
+    """Row-major index of the pair's materials in the ContactLaw tables."""
+    return bodies.material[p.a] * law.n_mat + bodies.material[p.b]
 
 
 @wp.func
-def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, R_ab: wp.quatd, t_ab: wp.vec3d,
-                     reach_b: wp.float64) -> bool:
-    """Edge ea of A (mapped into B's frame) comes within reach_b of B's centre."""
-    eva = geom.edge_v[geom.edge_start[sa] + ea]
-    va0 = geom.vert_start[sa]
-    a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-    a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-    return edge_near(a0, a1, wp.vec3d(F0, F0, F0), reach_b)
+def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History, start: int,
+                    count: int, k: int, hist_out: History, e: int):
+    """A touching sub-contact (feature k, pool entry e): its force and torque on both bodies by
+    atomics, its spring δ_s into the entry, its stiffness into the pair's sum. The elastic part is
+    −∇(w φ): w times the Hertz force plus φ times minus the weight's gradient."""
+    slot = hist_out.slot[e]
+    mp = material_pair(bodies, law, p)
+    m_eff = wp.float64(1.0) / (bodies.inv_mass[p.a] + bodies.inv_mass[p.b])
+    c = g.c
+    ra = c - p.xa
+    rb = c - p.xb
+    v_rel = (bodies.v[p.b] + wp.cross(bodies.w[p.b], rb)) - (bodies.v[p.a] + wp.cross(bodies.w[p.a], ra))
+    sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, find_slip(hist_in, start, count, k))
+    f = sf.f_visc + sf.f_el * g.n
+    phi = elastic_energy(law.estar[mp], g) / g.weight
+    wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)
+    wp.atomic_add(bodies.t, p.b, wp.cross(rb, f) - phi * g.dw_tb)
+    wp.atomic_add(bodies.f, p.a, -f - phi * g.dw_xa)
+    wp.atomic_add(bodies.t, p.a, -wp.cross(ra, f) - phi * g.dw_ta)
+    hist_out.slip[e] = sf.slip
+    wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
 @wp.func
-def b_edge_candidate(geom: ShapeGeometry, sb: int, eb: int, mask_b: vec_mask, t_ab: wp.vec3d,
-                     reach_a: wp.float64) -> bool:
-    """Edge eb of B may come within the gap of P_A: its ends share no outside plane of A (exact)
-    and it comes within reach_a of A's centre (t_ab, B's frame)."""
-    evb = geom.edge_v[geom.edge_start[sb] + eb]
-    if (vertex_mask(mask_b, evb[0]) & vertex_mask(mask_b, evb[1])) != wp.uint32(0):
-        return False
-    vb0 = geom.vert_start[sb]
-    return edge_near(geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]], t_ab, reach_a)
+def vertex_entry(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
+                 hist_out: History, e: int):
+    slot = hist_out.slot[e]
+    p = pair_pose(bodies, pairs, slot)
+    k = hist_out.feature[e]
+    g = vertex_feature(geom, p, k, law.blend)
+    if g.valid == 1:
+        add_entry_force(bodies, law, p, g, hist_in, hist_in.v_start[slot], hist_in.v_count[slot], k, hist_out, e)
 
 
 @wp.func
-def has_bit(bits: wp.uint64, e: int) -> bool:
-    return ((bits >> wp.uint64(e)) & wp.uint64(1)) != wp.uint64(0)
+def edge_entry(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
+               hist_out: History, e: int):
+    slot = hist_out.slot[e]
+    p = pair_pose(bodies, pairs, slot)
+    k = hist_out.feature[e]
+    g = edge_feature(geom, p, k, law.blend)
+    if g.valid == 1:
+        add_entry_force(bodies, law, p, g, hist_in, hist_in.e_start[slot], hist_in.e_count[slot], k, hist_out, e)
 
 
-EDGE_BITS = 64  # edges per shape whose candidacy is precomputed as bits (the rest: tested in the loop)
+@wp.kernel
+def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
+                          hist_out: History, workers: int):
+    """Listed vertex sub-contacts (contact_candidates.list_sub_contacts), `workers` threads each
+    taking every workers-th entry: a fixed launch whatever the count (capturable), one thread on
+    CPU (a CPU launch copies the struct arguments per thread, ~70 ns)."""
+    j = wp.tid()
+    n = wp.min(hist_out.used[0], hist_out.v_cap)
+    while j < n:
+        vertex_entry(geom, bodies, law, pairs, hist_in, hist_out, j)
+        j += workers
+
+
+@wp.kernel
+def edge_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
+                        hist_out: History, workers: int):
+    """Listed edge pairs (entries from v_cap on), as vertex_contact_forces."""
+    j = wp.tid()
+    n = wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
+    while j < n:
+        edge_entry(geom, bodies, law, pairs, hist_in, hist_out, hist_out.v_cap + j)
+        j += workers
 
 
 @wp.func
-def pair_contact(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, slot: int, hist_in: History,
-                 hist_out: History, errors: wp.array(dtype=wp.int32), diag: Diagnostics):
-    """Every sub-contact of the pair in this slot, its force and tangential history. Features that
-    cannot touch are skipped by exact tests (outside masks of the vertices, edges whose ends share
-    an outside plane) and the bounding-sphere reach."""
-    a = slot / pairs.max_per_body
-    b = pairs.other[slot]
-    sa = bodies.shape[a]
-    sb = bodies.shape[b]
-    xa = bodies.x[a]
-    xb = bodies.x[b]
-    qa = bodies.q[a]
-    qb = bodies.q[b]
-    gap = geom.radius[sa] + geom.radius[sb]
-    fr = pair_frames(xa, qa, xb, qb)
-
-    va = bodies.v[a]
-    vb = bodies.v[b]
-    wa = bodies.w[a]
-    wb = bodies.w[b]
-    m_eff = wp.float64(1.0) / (bodies.inv_mass[a] + bodies.inv_mass[b])
-    mp = bodies.material[a] * law.n_mat + bodies.material[b]
-    estar = law.estar[mp]
-    h_start = hist_in.start[slot]
-    h_count = hist_in.count[slot]
-    k_pair = hist_in.stiff[slot]
-
-    keys = vec_sub_i()
-    slip_x = vec_sub_d()
-    slip_y = vec_sub_d()
-    slip_z = vec_sub_d()
-    nsub = int(0)
-    fa = wp.vec3d(F0, F0, F0)
-    ta = wp.vec3d(F0, F0, F0)
-    fb = wp.vec3d(F0, F0, F0)
-    tb = wp.vec3d(F0, F0, F0)
-    best_depth = F0
-    best_n = wp.vec3d(F0, F0, F0)
+def pair_diagnostics(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist: History,
+                     slot: int, diag: Diagnostics):
+    p = pair_pose(bodies, pairs, slot)
+    mp = material_pair(bodies, law, p)
+    nv = hist.v_count[slot]
+    count = int(0)
+    depth = F0
+    normal = wp.vec3d(F0, F0, F0)
     energy = F0
-    stiff = F0
-    overflow = int(0)
-
-    # which features can touch: outside masks of both vertex sets, then candidate edges as bits
-    mask_a = outside_masks(geom, sa, sb, fr.R_ab, fr.t_ab, gap)
-    mask_b = outside_masks(geom, sb, sa, fr.R_ba, fr.t_ba, gap)
-    nva = geom.vert_count[sa]
-    nvab = nva + geom.vert_count[sb]
-    nea = geom.edge_count[sa]
-    neb = geom.edge_count[sb]
-    reach_a = geom.bound[sa] - geom.radius[sa] + gap
-    reach_b = geom.bound[sb] - geom.radius[sb] + gap
-    bits_a = wp.uint64(0)
-    for e in range(wp.min(nea, EDGE_BITS)):
-        if a_edge_candidate(geom, sa, e, fr.R_ab, fr.t_ab, reach_b):
-            bits_a = bits_a | (wp.uint64(1) << wp.uint64(e))
-    bits_b = wp.uint64(0)
-    for e in range(wp.min(neb, EDGE_BITS)):
-        if b_edge_candidate(geom, sb, e, mask_b, fr.t_ab, reach_a):
-            bits_b = bits_b | (wp.uint64(1) << wp.uint64(e))
-    n_feat = nvab + nea * neb
-    if (bits_a == wp.uint64(0) and nea <= EDGE_BITS) or (bits_b == wp.uint64(0) and neb <= EDGE_BITS):
-        n_feat = nvab
-
-    k = int(0)
-    while k < n_feat:
-        nxt = k + 1
-        cand = bool(False)
-        if k < nva:
-            cand = vertex_mask(mask_a, k) == wp.uint32(0)
-        elif k < nvab:
-            cand = vertex_mask(mask_b, k - nva) == wp.uint32(0)
-        else:
-            ea = (k - nvab) / neb
-            eb = (k - nvab) - ea * neb
-            near_a = bool(False)
-            if ea < EDGE_BITS:
-                near_a = has_bit(bits_a, ea)
-            else:
-                near_a = a_edge_candidate(geom, sa, ea, fr.R_ab, fr.t_ab, reach_b)
-            if not near_a:
-                nxt = nvab + (ea + 1) * neb  # skip the rest of A's edge ea
-            elif eb < EDGE_BITS:
-                cand = has_bit(bits_b, eb)
-            else:
-                cand = b_edge_candidate(geom, sb, eb, mask_b, fr.t_ab, reach_a)
-        g = SubGeometry()
-        g.valid = 0
-        if cand:
-            g = sub_contact_in_frames(geom, sa, sb, k, fr, xa, qa, xb, qb, law.blend)
+    for m in range(nv + hist.e_count[slot]):
+        e = hist.v_start[slot] + m
+        if m >= nv:
+            e = hist.e_start[slot] + m - nv
+        g = feature_of_pose(geom, p, hist.feature[e], law.blend)
         if g.valid == 1:
-            c = g.c
-            v_rel = (vb + wp.cross(wb, c - xb)) - (va + wp.cross(wa, c - xa))
-            sf = hertz_force(law, mp, m_eff, k_pair, g, v_rel, find_slip(hist_in, h_start, h_count, g.key))
-            fb = fb + sf.f_visc
-            tb = tb + wp.cross(c - xb, sf.f_visc)
-            fa = fa - sf.f_visc
-            ta = ta - wp.cross(c - xa, sf.f_visc)
-            # -∇(w φ): w times the Hertz force, plus φ times minus the weight's gradient
-            fel = sf.f_el * g.n
-            phi = elastic_energy(estar, g) / g.weight
-            fb = fb + fel - phi * g.dw_xb
-            tb = tb + wp.cross(c - xb, fel) - phi * g.dw_tb
-            fa = fa - fel - phi * g.dw_xa
-            ta = ta - wp.cross(c - xa, fel) - phi * g.dw_ta
-            energy += sf.energy
-            stiff += g.weight * FOUR_THIRDS * estar * wp.sqrt(g.rstar)
-            if g.delta > best_depth:
-                best_depth = g.delta
-                best_n = g.n
-            if nsub < MAX_SUB:
-                keys[nsub] = g.key
-                slip_x[nsub] = sf.slip[0]
-                slip_y[nsub] = sf.slip[1]
-                slip_z[nsub] = sf.slip[2]
-                nsub += 1
-            else:
-                overflow = 1
-        k = nxt
-    if overflow == 1:
-        errors[ERR_SUB_OVERFLOW] = 1
-    if diag.on == 1:
-        diag.count[slot] = nsub
-        diag.depth[slot] = best_depth
-        diag.normal[slot] = best_n
-        diag.energy[slot] = energy
-    if nsub == 0:
-        return
-    wp.atomic_add(bodies.f, a, fa)
-    wp.atomic_add(bodies.t, a, ta)
-    wp.atomic_add(bodies.f, b, fb)
-    wp.atomic_add(bodies.t, b, tb)
-    hist_out.stiff[slot] = stiff
-    base = wp.atomic_add(hist_out.used, 0, nsub)
-    if base + nsub > hist_out.key.shape[0]:
-        errors[ERR_POOL_OVERFLOW] = 1
-        return
-    hist_out.start[slot] = base
-    hist_out.count[slot] = nsub
-    for m in range(nsub):
-        hist_out.key[base + m] = keys[m]
-        hist_out.slip[base + m] = wp.vec3d(slip_x[m], slip_y[m], slip_z[m])
+            count += 1
+            energy += elastic_energy(law.estar[mp], g) + spring_energy(law, mp, g, hist.slip[e])
+            if g.delta > depth:
+                depth = g.delta
+                normal = g.n
+    diag.count[slot] = count
+    diag.depth[slot] = depth
+    diag.normal[slot] = normal
+    diag.energy[slot] = energy
 
 
-@wp.kernel(grid_stride=True)
-def contact_forces(
-    geom: ShapeGeometry,
-    bodies: Bodies,
-    law: ContactLaw,
-    pairs: PairList,
-    touching: SlotList,
-    hist_in: History,
-    hist_out: History,
-    errors: wp.array(dtype=wp.int32),
-    diag: Diagnostics,
-):
-    """Thread per pair left by the cull (pair_cull.cull_pairs). The work sits in a function so that
-    the idle threads of the fixed launch allocate none of its locals (they cost ~70 ns each on CPU)."""
-    k = wp.tid()
-    if k >= touching.n[0]:
-        return
-    pair_contact(geom, bodies, law, pairs, touching.slot[k], hist_in, hist_out, errors, diag)
+@wp.kernel
+def contact_diagnostics(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, touching: SlotList,
+                        hist: History, diag: Diagnostics, workers: int):
+    """Pairs kept by the cull, after the force pass (same poses): sub-contacts touching, the deepest
+    overlap and its normal, the elastic energy of the pair's springs (workers: as vertex_contact_forces)."""
+    i = wp.tid()
+    while i < touching.n[0]:
+        pair_diagnostics(geom, bodies, law, pairs, hist, touching.slot[i], diag)
+        i += workers

@@ -11,23 +11,11 @@ from .narrow_phase import separated
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.kernel(grid_stride=True)
-def cull_pairs(
-    geom: ShapeGeometry,
-    bodies: Bodies,
-    pairs: PairList,
-    listed: SlotList,
-    bond_intact: wp.array(dtype=wp.int32),
-    hist_out: History,
-    touching: SlotList,
-):
-    """Also clears each listed slot's history count and stiffness for this step (the contact
-    kernel writes them again for the pairs that touch)."""
-    k = wp.tid()
-    if k >= listed.n[0]:
-        return
-    slot = listed.slot[k]
-    hist_out.count[slot] = 0
+@wp.func
+def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, bond_intact: wp.array(dtype=wp.int32),
+              hist_out: History, touching: SlotList):
+    hist_out.v_count[slot] = 0
+    hist_out.e_count[slot] = 0
     hist_out.stiff[slot] = F0
     bnd = pairs.bond[slot]
     if bnd >= 0:
@@ -50,3 +38,23 @@ def cull_pairs(
     if separated(geom, sb, sa, fr.R_ba, fr.t_ba, gap):
         return
     touching.slot[wp.atomic_add(touching.n, 0, 1)] = slot
+
+
+@wp.kernel
+def cull_pairs(
+    geom: ShapeGeometry,
+    bodies: Bodies,
+    pairs: PairList,
+    listed: SlotList,
+    bond_intact: wp.array(dtype=wp.int32),
+    hist_out: History,
+    touching: SlotList,
+    workers: int,
+):
+    """Listed pairs, `workers` threads each taking every workers-th (see
+    contact.vertex_contact_forces). Also clears each listed slot's sub-contact counts and stiffness
+    for this step (written again for the pairs it keeps)."""
+    k = wp.tid()
+    while k < listed.n[0]:
+        cull_pair(geom, bodies, pairs, listed.slot[k], bond_intact, hist_out, touching)
+        k += workers

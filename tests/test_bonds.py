@@ -163,13 +163,16 @@ def cantilever_cpu():
     return {p: _cantilever_deflection("cpu", p) for p in ("moment", "corners")}
 
 
-def test_cantilever_deflection(device, cantilever_cpu):
+def test_cantilever_deflection(device, request):
     """Ten free cubes cantilevered from a fixed one, tip load F at the last cube's centre.
 
     Euler–Bernoulli with the stiffness the model implies: E_eff = D11 (the normal springs), I =
     b h³/12, L = K L_e = distance from the clamped cube's centre to the loaded one's (each face's
     springs span L_c = one centre-to-centre distance): δ = F L³ / (3 D11 I)."""
-    res = cantilever_cpu if device == "cpu" else {p: _cantilever_deflection(device, p) for p in ("moment", "corners")}
+    # the CPU results are shared with other tests (module fixture); asked for only on CPU, so a CUDA
+    # machine without a CPU compiler runs the CUDA case alone
+    res = (request.getfixturevalue("cantilever_cpu") if device == "cpu"
+           else {p: _cantilever_deflection(device, p) for p in ("moment", "corners")})
     (d_m, mat, K), (d_c, _, _) = res["moment"], res["corners"]
     F, Le, I, A = 1.0e3, 1.0, 1.0 / 12.0, 1.0
     eb = F * (K * Le) ** 3 / (3.0 * mat.d11 * I)
@@ -217,9 +220,10 @@ def cantilever_break_cpu():
     return {p: _cantilever_break("cpu", p) for p in ("moment", "corners")}
 
 
-def test_cantilever_breaking_load(device, cantilever_break_cpu):
+def test_cantilever_breaking_load(device, request):
     """Beam theory: the root face breaks when σ_t = 6 M/(b h²), M = F a (a = 2.5 m)."""
-    res = cantilever_break_cpu if device == "cpu" else {p: _cantilever_break(device, p) for p in ("moment", "corners")}
+    res = (request.getfixturevalue("cantilever_break_cpu") if device == "cpu"
+           else {p: _cantilever_break(device, p) for p in ("moment", "corners")})
     f_m, f_theory, lg, _ = res["moment"]
     # 10% (the issue's figure). Measured +0.3% (the drag and inertia of the slow ramp); the
     # corner-extrapolated stress is exact for the linear field the 2×2 Gauss points carry.

@@ -212,15 +212,6 @@ def block_on_incline():
     return Simulator(model, state, dt_factor=0.2, reference_speed=1.0)
 
 
-def pair_history(sim, slot):
-    """(keys, slips) of a pair slot in the history buffer the last contact pass wrote."""
-    h = sim.collision.hist[sim.collision.parity]
-    start, count = int(h.start.numpy()[slot]), int(h.count.numpy()[slot])
-    keys, slips = h.key.numpy()[start:start + count], h.slip.numpy()[start:start + count]
-    order = np.argsort(keys)
-    return keys[order].copy(), slips[order].copy()
-
-
 def test_tangential_history_survives_rebuild():
     """Settle the block (it sticks), then move the helper next to it and force a rebuild: the pair
     changes slot, keeps its four sub-contacts' slip vectors, and the run continues exactly as an
@@ -235,7 +226,7 @@ def test_tangential_history_survives_rebuild():
         for _ in range(n_settle):
             sim.step()
         slot = slot_of(sim, block, plane)
-        keys, slips = pair_history(sim, slot)
+        keys, slips = sim.collision.slot_history(slot)
         v_rest = np.linalg.norm(sim.state.v.numpy()[block])
         if case != "reference":
             # helper to 0.1 skin beyond the block's bounding sphere... inside the listing range
@@ -249,23 +240,26 @@ def test_tangential_history_survives_rebuild():
             assert slot_of(sim, block, helper) >= 0 and new_slot != slot, "the rebuild did not move the pair's slot"
             h = sim.collision.hist[sim.collision.parity]
             if case == "history dropped":
-                cnt = h.count.numpy().copy()
-                cnt[new_slot] = 0
-                h.count.assign(cnt)
+                for counts in (h.v_count, h.e_count):
+                    cnt = counts.numpy().copy()
+                    cnt[new_slot] = 0
+                    counts.assign(cnt)
             else:
-                k2, s2 = pair_history(sim, new_slot)
+                k2, s2 = sim.collision.slot_history(new_slot)
                 np.testing.assert_array_equal(k2, keys)
                 np.testing.assert_array_equal(s2, slips)
         for _ in range(n_after):
             sim.step()
         sim.check()
         s = sim.state.numpy()
-        k_end, s_end = pair_history(sim, slot_of(sim, block, plane))
+        k_end, s_end = sim.collision.slot_history(slot_of(sim, block, plane))
         runs[case] = dict(keys=keys, slips=slips, x=s["x"][block], k_end=k_end, s_end=s_end, v_rest=v_rest)
     ref, reb, drop = runs["reference"], runs["rebuild"], runs["history dropped"]
-    # the block is held by friction: four vertex sub-contacts, slips of ~(m g sin θ / 4 / k_s)^(2/3)
-    assert len(ref["keys"]) == 4
+    # the block is held by friction: four vertex sub-contacts, slips of ~(m g sin θ / 4 / k_s)^(2/3);
+    # the pair's other listed candidates did not touch and carry δ_s = 0
     slip_len = np.linalg.norm(ref["slips"], axis=1)
+    assert (slip_len > 0).sum() == 4, ref["keys"][slip_len > 0]
+    slip_len = slip_len[slip_len > 0]
     print(f"at the rebuild: |v| = {ref['v_rest']:.1e} m/s, slip {slip_len.min():.3e} .. {slip_len.max():.3e} m")
     assert ref["v_rest"] < 1e-3  # resting (it slid ~1 mm at ~0.03 m/s before the springs held)
     assert slip_len.min() > 1e-4

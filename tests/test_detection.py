@@ -48,7 +48,7 @@ from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels import contact as kc
 from dpdem_warp.materials import Material
-from dpdem_warp.simulator import Simulator
+from dpdem_warp.simulator import SimulationError, Simulator
 
 DEVICES = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() > 0 else [])
 
@@ -380,7 +380,7 @@ def build_pairs(seed=SEED, n_pairs=N_PAIRS) -> dict:
     return dict(pool=pool, ia=ia, ib=ib, kinds=kinds, gap=gap, s=s, x_a=x_a, x_b=x_b, R_a=R_a, R_b=R_b, n=n)
 
 
-def build_simulator(pairs, device):
+def build_simulator(pairs, device, **options):
     """All A bodies first, then all B bodies (so the pair's slot belongs to A and diag normals run
     A -> B); positions and orientations are written into the state directly."""
     pool, n_pairs = pairs["pool"], len(pairs["s"])
@@ -408,7 +408,7 @@ def build_simulator(pairs, device):
     q[a], q[bb] = Rotation.from_matrix(pairs["R_a"]).as_quat(), Rotation.from_matrix(pairs["R_b"]).as_quat()
     state.x.assign(x)
     state.q.assign(q)
-    sim = Simulator(model, state, dt=1.0e-6, reference_speed=1.0)  # builds the pair list from x, q
+    sim = Simulator(model, state, dt=1.0e-6, reference_speed=1.0, **options)  # builds the pair list from x, q
     return sim, a, bb
 
 
@@ -448,23 +448,9 @@ def run(request):
                                   x[a], R[a], x[b], R[b], pairs["n"], np.abs(pairs["s"]) + D_EXTRA)
     t3 = time.perf_counter()
     ref = _CACHE["ref"]
-    # sub-contact capacity: the kernel counts at most MAX_SUB per pair and flags one more, so
-    # rerun with only the separated pairs listed, then only the intersecting ones, and read the flag
-    c = sim.collision
-    count = c.pairs.count.numpy().copy()  # .numpy() of a CPU array is a view: copy before assigning
-    flags = {}
-    for name, keep in (("separated", ~ref["intersect"]), ("intersecting", ref["intersect"])):
-        trial = count.copy()
-        trial[a[~keep]] = 0
-        c.pairs.count.assign(trial)
-        c.relist()
-        c.errors.zero_()
-        c.contact(sim.bodies, sim.law)
-        flags[name] = c.errors.numpy().copy()
-    c.pairs.count.assign(count)
-    c.relist()
     print(f"\n[{request.param}] build {t1 - t0:.1f} s, kernel {t2 - t1:.2f} s, reference {t3 - t2:.1f} s")
-    return dict(pairs=pairs, k=k, ref=ref, delta=pairs["gap"] - ref["d"], x_a=k["x"][a], x_b=k["x"][b], flags=flags)
+    return dict(pairs=pairs, k=k, ref=ref, delta=pairs["gap"] - ref["d"], x_a=k["x"][a], x_b=k["x"][b],
+                device=request.param)
 
 
 # ----------------------------------------------------------------------------- tests
@@ -502,16 +488,16 @@ def test_pair_list_holds_every_pair(run):
     assert e[kc.ERR_PAIR_OVERFLOW] == 0 and e[kc.ERR_POOL_OVERFLOW] == 0 and e[kc.ERR_NAN_BODY] == 0, e
 
 
-def test_sub_contact_capacity(run):
-    """No separated pair (face-face manifolds included) carries more than MAX_SUB sub-contacts,
-    which would stop a run with SimulationError. Intersecting pairs may (reported only)."""
-    k, ref, kinds = run["k"], run["ref"], run["pairs"]["kinds"]
-    full = k["count"] >= kc.MAX_SUB
-    print(f"pairs at MAX_SUB={kc.MAX_SUB}: {(full & ~ref['intersect']).sum()} separated "
-          f"({np.unique(kinds[full & ~ref['intersect']])}), {(full & ref['intersect']).sum()} intersecting; "
-          f"overflow flag: separated {run['flags']['separated'][kc.ERR_SUB_OVERFLOW]}, "
-          f"intersecting {run['flags']['intersecting'][kc.ERR_SUB_OVERFLOW]}")
-    assert run["flags"]["separated"][kc.ERR_SUB_OVERFLOW] == 0
+def test_sub_contact_list_overflow_raises(run):
+    """A sub-contact list too small for the pairs' candidate features stops the run with an error
+    naming the parameter and family; the default capacity holds every pair of this test."""
+    k, pairs = run["k"], run["pairs"]
+    assert k["errors"][kc.ERR_POOL_OVERFLOW] == 0
+    for family in ("vertex", "edge"):
+        sim, _, _ = build_simulator(pairs, run["device"], **{f"{family}_candidates_per_body": 1})
+        sim.step()
+        with pytest.raises(SimulationError, match=f"{family} family.*{family}_candidates_per_body"):
+            sim.check()
 
 
 def test_contact_iff_overlap(run):
@@ -608,7 +594,7 @@ HANDOVER_FORCE = (
     "closest-point direction down to -0.38) and in 92 of 2507 intersecting pairs. Separated pairs: "
     "every sub-contact normal has a positive component along the closest-point direction (each joins a "
     "point of B to a point of A across the separating slab), so the backward part is the hand-over term "
-    "-phi grad(w) that contact_forces adds (kernels/contact.py: margin_gradient for vertex support-margin "
+    "-phi grad(w) that the force kernels add (kernels/contact.py: margin_gradient for vertex support-margin "
     "weights, edge_weight_gradient for edge-pair end weights): end_margin uses unit(q - v) with |q - v| ~ "
     "the base-polyhedron gap, so |grad w| ~ 1/(blend |q - v|) dwarfs k_n delta^1.5 when r >> gap. Measured "
     "before the analytic gradients (energy differences, same model): 14 separated pairs, min cos -0.69; "
