@@ -634,7 +634,9 @@ def edge_entry(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: Pair
         add_entry_force(bodies, law, p, g, hist_in, hist_in.e_start[slot], hist_in.e_count[slot], k, hist_out, e)
 
 
-@wp.kernel
+# register cap: 146 -> 128 spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on
+# the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)
+@wp.kernel(cuda_max_registers=128)
 def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                           hist_out: History, workers: int):
     """Listed vertex sub-contacts (contact_candidates.list_sub_contacts), `workers` threads each

@@ -182,7 +182,9 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, h
         edge_pairs(geom, p, bits_a, bits_b, mask_b, reach_a, reach_b, hist, slot, hist.v_cap + r[0], r[1])
 
 
-@wp.kernel
+# register cap: 214 -> 128 spills ~0.6 kB but doubles the resident threads (288 -> 512 per SM);
+# measured on the H100, 1e5-body settled pile: 3.26 -> 2.55 ms
+@wp.kernel(cuda_max_registers=128)
 def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist: History,
                       errors: wp.array(dtype=wp.int32), workers: int):
     """Pairs kept by the cull (workers: as contact.vertex_contact_forces): their candidate features
