@@ -18,7 +18,7 @@ next step looks it up by feature in the previous step's list (``hist_in``).
 import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
-from .narrow_phase import KIND_EDGE, KIND_FACE, edge_vs_edge, vertex_vs_polyhedron
+from .narrow_phase import KIND_EDGE, KIND_FACE, EdgeHit, edge_vs_edge, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
 
@@ -240,6 +240,57 @@ def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
     return out
 
 
+@wp.struct
+class CrossedNormal:
+    valid: int  # 1 when edges a and b have passed through each other
+    n: wp.vec3d  # their common normal, out of A and into B (B's frame)
+    out_b: wp.vec3d  # sum of the normals of b's two faces (B's frame)
+
+
+@wp.func
+def plane_distance(geom: ShapeGeometry, shape: int, p: wp.vec3d) -> wp.float64:
+    """max over the face planes of shape of n_f·p − d_f (shape's frame): negative inside the base
+    polyhedron, minus the distance to its nearest face there [m]."""
+    f0 = geom.face_start[shape]
+    out = wp.float64(-1.0e300)
+    for f in range(geom.face_count[shape]):
+        out = wp.max(out, wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f])
+    return out
+
+
+@wp.func
+def in_normal_cone(n: wp.vec3d, n1: wp.vec3d, n2: wp.vec3d) -> bool:
+    """n lies in the normal cone of an edge with face normals n1, n2 (n ⊥ the edge)."""
+    t = wp.cross(n1, n2)
+    return wp.dot(wp.cross(n1, n), t) >= F0 and wp.dot(wp.cross(n, n2), t) >= F0 and wp.dot(n, n1 + n2) > F0
+
+
+@wp.func
+def crossed_normal(geom: ShapeGeometry, sa: int, sb: int, efa: wp.vec2i, eb: int, a0: wp.vec3d, a1: wp.vec3d,
+                   b0: wp.vec3d, b1: wp.vec3d, eh: EdgeHit, R_ba: wp.quatd) -> CrossedNormal:
+    """Edges a (faces efa of A) and b of B, ends in B's frame, closest points eh: the common normal
+    n = ±unit(d_a × d_b) turned out of A. The edges have passed through each other when n lies in
+    the normal cone of a, −n in that of b (the edges are a touching pair of the two polyhedra's
+    Minkowski difference) and B's closest point lies behind A's along n, (p_b − p_a)·n < 0."""
+    out = CrossedNormal()
+    out.valid = 0
+    fa0 = geom.face_start[sa]
+    fb0 = geom.face_start[sb]
+    efb = geom.edge_f[geom.edge_start[sb] + eb]
+    na1 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[0]])
+    na2 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[1]])
+    n = wp.normalize(wp.cross(a1 - a0, b1 - b0))
+    if wp.dot(n, na1 + na2) < F0:
+        n = -n
+    out.n = n
+    mb1 = geom.face_normal[fb0 + efb[0]]
+    mb2 = geom.face_normal[fb0 + efb[1]]
+    out.out_b = mb1 + mb2
+    if wp.dot(eh.pb - eh.pa, n) < F0 and in_normal_cone(n, na1, na2) and in_normal_cone(-n, mb1, mb2):
+        out.valid = 1
+    return out
+
+
 @wp.func
 def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
                      R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
@@ -247,8 +298,11 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     """Edge ea of A (ends a0, a1 given in B's frame) against edge eb of B, by the crossing point on
     B's edge measured against P_A: its distance is continuous whether A's closest feature is edge
     a itself or one of a's two faces (an edge lying over a face and crossing its boundary), so no
-    normal-cone switch is needed. The end weight depends on the four segment ends alone; its
-    gradient over them (edge_weight_gradient, analytic) is chained to the rigid motions of A and B."""
+    normal-cone switch is needed. Deep overlap (base polyhedra intersecting) has two rules: edges
+    that have passed through each other take their common normal (crossed_normal), and an edge b
+    inside P_A whose faces look away from A along the normal (a back edge pushed in) gives no
+    sub-contact. The end weight depends on the four segment ends alone; its gradient over them
+    (edge_weight_gradient, analytic) is chained to the rigid motions of A and B."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
@@ -269,15 +323,33 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
     if not near_a:
         return out
-    n_a = h.normal
-    out.delta = gap - h.sep
-    q = h.point
+    crossed = crossed_normal(geom, sa, sb, efa, eb, a0, a1, b0, b1, eh, R_ba)
+    depth_b = F0  # of A's closest point inside P_B
+    if crossed.valid == 1:
+        depth_b = -plane_distance(geom, sb, eh.pa)
+    if depth_b > F0:
+        # the edges have passed through each other (A's closest point inside P_B): the common
+        # normal, out of A and into B, and the lines' overlap along it, capped by the depth of
+        # A's point in P_B and, when B's point is inside P_A, by its depth there (a point's depth
+        # bounds the pair's penetration depth)
+        n_b = crossed.n
+        depth = wp.min(wp.dot(eh.pa - eh.pb, n_b), depth_b)
+        if h.sep < F0:
+            depth = wp.min(depth, -h.sep)
+        out.delta = gap + depth
+        out.n = wp.quat_rotate(qb, n_b)
+        out.c = wp.quat_rotate(qb, HALF * (eh.pa + ra * n_b + eh.pb - rb * n_b)) + xb
+    else:
+        n_a = h.normal
+        if h.sep < F0 and wp.dot(wp.quat_rotate_inv(R_ba, n_a), crossed.out_b) >= F0:
+            return out  # B's edge b inside P_A faces away from A along n: a back edge pushed in
+        out.delta = gap - h.sep
+        out.n = wp.quat_rotate(qa, n_a)
+        out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
     if out.delta <= F0:
         return out
     out.weight = edge_end_weight(a0, a1, b0, b1, blend)
     out.rstar = wp.sqrt(ra * rb)
-    out.n = wp.quat_rotate(qa, n_a)
-    out.c = wp.quat_rotate(qa, HALF * (q + ra * n_a + p - rb * n_a)) + xa
     out.valid = int(out.weight > F0)
     if out.weight > F0 and out.weight < F1:
         grad = edge_weight_gradient(a0, a1, b0, b1, blend)

@@ -558,18 +558,15 @@ def test_deep_overlap_found_and_bounded(run):
 
 
 CROSSED_EDGES = (
-    "kernels/contact.py sub_contact, edge-pair branch (eh = edge_vs_edge ... n_a = h.normal): the "
-    "normal and overlap of an edge-edge sub-contact come from vertex_vs_polyhedron(P_A, crossing point "
-    "on B's edge), accepted when that feature is edge a or one of its two faces (near_a). Once the edges "
-    "have passed through each other (base polyhedra intersecting), the crossing point lies behind edge "
-    "a: outside P_A beyond the face of a that looks away from B, or inside P_A nearer to that face; the "
-    "sub-contact then takes that face's normal (n·(x_B - x_A) < 0) and overlap r_A + r_B - sep instead of "
-    "r_A + r_B + |crossing depth|. It should use the common normal ±(d_a × d_b) oriented out of A "
-    "(e.g. positive along n_f1 + n_f2 of edge a) with δ = r_A + r_B - (p_b - p_a)·n, continuous "
-    "through the crossing. 68 of 2507 intersecting pairs (35 of the edge-edge kind) have their deepest "
-    "normal pointing from B to A, always an edge-edge sub-contact; in some (pair 98) it is the pair's only "
-    "sub-contact, so the whole pair force pushes B further into A.")
-
+    "kernels/contact.py edge_sub_contact: the normal and overlap of an edge pair come from "
+    "vertex_vs_polyhedron(P_A, crossing point on B's edge), accepted when that feature is edge a or one of its "
+    "two faces. Two deep-overlap rules fix most pairs whose edges have passed through each other: the common "
+    "normal when the edges are a Minkowski edge pair behind each other with A's point inside P_B "
+    "(crossed_normal; test_crossed_edges_take_the_common_normal), and no sub-contact for a back edge of B "
+    "inside P_A. 68 of 2507 intersecting pairs had their deepest normal pointing from B to A before them, 24 "
+    "now, always an edge pair, mostly with B's point outside P_A beyond the face of a that looks away from B "
+    "and A's point outside P_B: dropping those too (a rule tried) leaves 2 deep pairs with no sub-contact at "
+    "all.")
 
 
 @pytest.mark.xfail(strict=True, reason=CROSSED_EDGES)
@@ -591,7 +588,8 @@ def test_deep_overlap_normal_points_from_a_to_b(run):
 
 HANDOVER_FORCE = (
     "Net contact force on B points toward A in 11 of 4992 SEPARATED pairs in contact (cos with the "
-    "closest-point direction down to -0.38) and in 92 of 2507 intersecting pairs. Separated pairs: "
+    "closest-point direction down to -0.38) and in 69 of 2507 intersecting pairs (92 before the deep-overlap "
+    "rules of the crossed-edge xfail above). Separated pairs: "
     "every sub-contact normal has a positive component along the closest-point direction (each joins a "
     "point of B to a point of A across the separating slab), so the backward part is the hand-over term "
     "-phi grad(w) that the force kernels add (kernels/contact.py: margin_gradient for vertex support-margin "
@@ -621,3 +619,34 @@ def test_net_force_pushes_bodies_apart(run):
     print(f"net force toward A: {len(bad_sep)} separated pairs (min cos {np.nanmin(c_sep[sep]):+.3f}), "
           f"{len(bad_deep)} intersecting pairs (min cos {np.nanmin(c_deep[deep]):+.3f})")
     assert len(bad_sep) == 0 and len(bad_deep) == 0
+
+
+@pytest.mark.parametrize("device", DEVICES)
+def test_crossed_edges_take_the_common_normal(device):
+    """Two cubes with crossed 90° edges (A's top edge along x, B's bottom edge along y), pushed
+    through each other by D along z: the deepest sub-contact is that edge pair, its normal is the
+    common normal +z (out of A, into B) and its overlap r_A + r_B + min(D, depths of the two
+    closest points in the other base polyhedron) = r_A + r_B + D/√2. The crossing-point rule alone
+    gives a face normal of A at 45° from it (same overlap), so the normal tells the two apart.
+    (Four more edge pairs touch at δ = r_A + r_B, weight 0.06: b piercing A's two top faces at
+    their end edges, in mirror pairs, so the net force on B stays along z.)"""
+    r, half, D = 0.01, 0.2, 0.004
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(Material("ice", density=900.0, young=1.0e8, poisson=0.3, restitution=1.0))
+    cube = shapes.box((2 * half, 2 * half, 2 * half), r)
+    top = (half - r) * math.sqrt(2.0)  # centre to the base edge of the cube turned 45° (P = Q inset by r)
+    b.add_body(cube, m, position=(0.0, 0.0, -top), orientation=Rotation.from_euler("x", 45, degrees=True).as_quat())
+    b.add_body(cube, m, position=(0.0, 0.0, top - D), orientation=Rotation.from_euler("y", 45, degrees=True).as_quat())
+    model, state = b.finalize(device)
+    sim = Simulator(model, state, dt=1.0e-6, reference_speed=1.0)
+    c = sim.collision
+    c.enable_diagnostics()
+    c.contact(sim.bodies, sim.law)
+    slot = int(np.flatnonzero(c.diag.count.numpy() > 0)[0])
+    # the normal: two unit vectors from float64 rotations (round-off ~1e-16); the 45° face normal
+    # of the crossing-point rule is 0.79 rad away
+    assert _angle(c.diag.normal.numpy()[slot], np.array([0.0, 0.0, 1.0])) < 1e-9
+    # overlap: 2 r + D/√2 from positions of ~0.3 m (round-off ~1e-16 m)
+    assert c.diag.depth.numpy()[slot] == pytest.approx(2 * r + D / math.sqrt(2.0), abs=1e-12)
+    f = sim.state.f.numpy()
+    assert f[1, 2] > 0.0 and np.abs(f[1, :2]).max() < 1e-9 * f[1, 2]
