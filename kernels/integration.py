@@ -5,21 +5,37 @@ torque-free motion by the symmetric splitting of Dullweber, Leimkuhler & McLachl
 exact rotations about the body axes x(h/2) y(h/2) z(h) y(h/2) x(h/2). The splitting is explicit,
 keeps |L| to rounding and the energy error bounded (no drift), gyroscopic term included.
 """
+from typing import Any
+
 import warp as wp
 
 from .contact import ERR_NAN_BODY, ERR_NAN_STEP, FLAG_FIXED, FLAG_KINEMATIC, Bodies
-from .geometry import F0, HALF
+from .geometry import F0
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def rotate_about_body_axis(q: wp.quatd, L: wp.vec3d, inertia: wp.vec3d, axis: int, h: wp.float64):
-    """Exact flow of H_axis = L_axis² / (2 I_axis) over h: returns (q, L_body)."""
-    e = wp.vec3d(F0, F0, F0)
-    e[axis] = wp.float64(1.0)
+def rotate_about_body_axis(q: Any, L: Any, inertia: Any, axis: int, h: Any):
+    """Exact flow of H_axis = L_axis² / (2 I_axis) over h: returns (q, L_body). Generic over the
+    precision (quatd/vec3d/float64 in the engine; float32 in the precision test)."""
+    e = type(L)()
+    e[axis] = type(h)(1.0)
     dq = wp.quat_from_axis_angle(e, h * L[axis] / inertia[axis])
     return q * dq, wp.quat_rotate_inv(dq, L)
+
+
+@wp.func
+def free_rotation(q: Any, L: Any, inertia: Any, dt: Any):
+    """Torque-free motion over dt by the symmetric splitting x(h/2) y(h/2) z(h) y(h/2) x(h/2):
+    (orientation body -> world, body-frame angular momentum) -> the same after dt."""
+    h = type(dt)(0.5) * dt
+    q, L = rotate_about_body_axis(q, L, inertia, 0, h)
+    q, L = rotate_about_body_axis(q, L, inertia, 1, h)
+    q, L = rotate_about_body_axis(q, L, inertia, 2, dt)
+    q, L = rotate_about_body_axis(q, L, inertia, 1, h)
+    q, L = rotate_about_body_axis(q, L, inertia, 0, h)
+    return wp.normalize(q), L
 
 
 @wp.kernel
@@ -51,13 +67,7 @@ def integrate_bodies(
         I = inertia[i]
         wb = wp.quat_rotate_inv(q, w)
         L = wp.cw_mul(I, wb) + wp.quat_rotate_inv(q, bodies.t[i]) * dt
-        h = HALF * dt
-        q, L = rotate_about_body_axis(q, L, I, 0, h)
-        q, L = rotate_about_body_axis(q, L, I, 1, h)
-        q, L = rotate_about_body_axis(q, L, I, 2, dt)
-        q, L = rotate_about_body_axis(q, L, I, 1, h)
-        q, L = rotate_about_body_axis(q, L, I, 0, h)
-        q = wp.normalize(q)
+        q, L = free_rotation(q, L, I, dt)
         w = wp.quat_rotate(q, wp.cw_div(L, I))
     s = x[0] + x[1] + x[2] + v[0] + v[1] + v[2] + w[0] + w[1] + w[2]
     if not wp.isfinite(s):

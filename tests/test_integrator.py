@@ -12,7 +12,10 @@ import sys
 
 import numpy as np
 import pytest
+import warp as wp
 from scipy.integrate import solve_ivp
+
+from dpdem_warp.kernels.integration import free_rotation
 
 sys.path.insert(0, os.path.dirname(__file__))
 from dem_scenes import free_body, spin  # noqa: E402
@@ -90,3 +93,52 @@ def test_asymmetric_body_conserves_energy_and_momentum(device):
     t = np.arange(n + 1) * DT
     ref = solve_ivp(rhs, (0.0, t[-1]), w0, t_eval=t, method="DOP853", rtol=1e-12, atol=1e-14).y.T
     assert np.abs(w_body - ref).max() / np.linalg.norm(w0) < 1e-3
+
+
+def free_rotation_kernel(quat, vec, scalar):
+    """One thread: n steps of the engine's torque-free splitting (kernels/integration.free_rotation)
+    in the given precision, recording body-frame ω and world-frame L before each step."""
+
+    @wp.kernel(module="unique")
+    def run(q0: quat, L0: vec, inertia: vec, dt: scalar, w_body: wp.array(dtype=vec), L_world: wp.array(dtype=vec)):
+        q = q0
+        L = L0
+        for i in range(w_body.shape[0]):
+            w_body[i] = wp.cw_div(L, inertia)
+            L_world[i] = wp.quat_rotate(q, L)
+            q, L = free_rotation(q, L, inertia, dt)
+
+    return run
+
+
+def test_torque_free_precision_float32_figure():
+    """The float32 figure of the torque-free test (issue: 'state the float32 figure'): the same
+    splitting, run in float32 and float64 on the symmetric top of test_symmetric_top_precession
+    (plate 1 × 1 × 0.3, unit mass, ten precession periods = 15,053 steps, |ω| dt ≈ 0.005).
+    float64 stays within the 1e-6 of CONSERVATION_TOL (measured: energy 8.5e-8, |L| 6.5e-13).
+    float32 drifts: measured energy 1.5e-3, |L| 7.3e-4, world L 7.4e-4, growing linearly: each
+    float32 sub-rotation scales L by |dq|² = 1 ± O(ε32) with a bias, 5 per step, 15,053 × 5 × 6e-8
+    = 4.5e-3 at most. So float32 orientations need float64 angular momentum (or a renormalised
+    |L|) for runs of 1e4 steps and more; the engine stays float64 (SPEC §7)."""
+    w0 = np.array([0.6, 0.3, 2.0])
+    inertia = np.array([1.0 + 0.09, 1.0 + 0.09, 2.0]) / 12.0
+    omega = (inertia[2] - inertia[0]) / inertia[0] * w0[2]
+    n = int(math.ceil(N_PERIODS * 2.0 * math.pi / abs(omega) / DT))
+    drift = {}
+    for name, quat, vec, scalar in (("float32", wp.quatf, wp.vec3f, wp.float32),
+                                    ("float64", wp.quatd, wp.vec3d, wp.float64)):
+        w_body = wp.zeros(n, dtype=vec, device="cpu")
+        L_world = wp.zeros(n, dtype=vec, device="cpu")
+        wp.launch(free_rotation_kernel(quat, vec, scalar), 1,
+                  [quat(0.0, 0.0, 0.0, 1.0), vec(*(inertia * w0)), vec(*inertia), scalar(DT), w_body, L_world],
+                  device="cpu")
+        w, Lw = w_body.numpy().astype(np.float64), L_world.numpy().astype(np.float64)
+        energy = 0.5 * np.einsum("ij,ij->i", w, w * inertia)
+        L_norm = np.linalg.norm(Lw, axis=1)
+        drift[name] = (np.abs(energy / energy[0] - 1.0).max(), np.abs(L_norm / L_norm[0] - 1.0).max(),
+                       np.abs(Lw - Lw[0]).max() / L_norm[0])
+        print(f"{name}: {n} steps, max relative drift: energy {drift[name][0]:.2e}, |L| {drift[name][1]:.2e}, "
+              f"world L {drift[name][2]:.2e}")
+    assert max(drift["float64"]) < CONSERVATION_TOL
+    # the rounding bound above; a splitting error would show in float64 first
+    assert max(drift["float32"]) < n * 5 * np.finfo(np.float32).eps / 2
