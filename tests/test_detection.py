@@ -81,12 +81,12 @@ TOL_ANGLE = 1.0e-8  # [rad]
 # ----------------------------------------------------------------------------- random geometry
 
 
-def random_pool(rng) -> list:
-    """Convex hulls of 6-14 random points on a jittered ellipsoid of semi-axes ~0.5 m; r = 2-15 %
-    of the inradius of Q (built once without dilation to learn the inradius)."""
+def random_pool(rng, n_shapes=N_SHAPES, points=(6, 15)) -> list:
+    """Convex hulls of 6-14 (`points`) random points on a jittered ellipsoid of semi-axes ~0.5 m;
+    r = 2-15 % of the inradius of Q (built once without dilation to learn the inradius)."""
     pool = []
-    for k in range(N_SHAPES):
-        n = int(rng.integers(6, 15))
+    for k in range(n_shapes):
+        n = int(rng.integers(*points))
         p = rng.normal(size=(n, 3))
         p /= np.linalg.norm(p, axis=1)[:, None]
         p *= rng.uniform(0.6, 1.0, size=(n, 1)) * 0.5 * rng.uniform(0.7, 1.3, size=3)
@@ -359,13 +359,14 @@ def reference(shapes_of, x_a, R_a, x_b, R_b, n_dir, bound, chunk=100):
 # ----------------------------------------------------------------------------- the scene
 
 
-def build_pairs(seed=SEED, n_pairs=N_PAIRS) -> dict:
-    """Host-side pair set: shapes, COMs, orientations, construction direction n and gap s."""
+def build_pairs(seed=SEED, n_pairs=N_PAIRS, pool=None) -> dict:
+    """Host-side pair set: shapes (random_pool unless given), COMs, orientations, construction
+    direction n and gap s."""
     rng = np.random.default_rng(seed)
-    pool = random_pool(rng)
+    pool = random_pool(rng) if pool is None else pool
     radius = np.array([s.radius for s in pool])
-    ia = rng.integers(0, N_SHAPES, n_pairs)
-    ib = rng.integers(0, N_SHAPES, n_pairs)
+    ia = rng.integers(0, len(pool), n_pairs)
+    ib = rng.integers(0, len(pool), n_pairs)
     kinds = rng.choice(list(KINDS), size=n_pairs, p=list(KINDS.values()))
     gap = radius[ia] + radius[ib]
     s = rng.uniform(-0.5, 1.5, n_pairs) * gap
@@ -389,7 +390,7 @@ def build_simulator(pairs, device, **options):
     m = b.add_material(Material("ice", density=900.0, young=1.0e8, poisson=0.3, restitution=1.0))
     body = {}
     for side, key in ((0, "ia"), (1, "ib")):
-        for k in range(N_SHAPES):
+        for k in range(len(pool)):
             sel = np.flatnonzero(pairs[key] == k)
             if len(sel) == 0:
                 continue
@@ -650,3 +651,31 @@ def test_crossed_edges_take_the_common_normal(device):
     assert c.diag.depth.numpy()[slot] == pytest.approx(2 * r + D / math.sqrt(2.0), abs=1e-12)
     f = sim.state.f.numpy()
     assert f[1, 2] > 0.0 and np.abs(f[1, :2]).max() < 1e-9 * f[1, 2]
+
+
+def test_shapes_beyond_the_mask_and_bit_widths():
+    """Hulls of 60-90 points (more than MASK_VERTS = 32 vertices and EDGE_BITS = 64 edges), where
+    the candidate list falls back to testing the features past those widths one by one: the
+    same detection guarantees as the main pair set (contact iff overlap outside the band; exact
+    overlap and normal for separated pairs), on 400 random pairs (CPU)."""
+    from dpdem_warp.kernels.contact_candidates import EDGE_BITS
+    from dpdem_warp.kernels.narrow_phase import MASK_VERTS
+
+    pool = random_pool(np.random.default_rng(SEED + 1), n_shapes=4, points=(60, 91))
+    assert min(len(s.vertices) for s in pool) > MASK_VERTS and min(len(s.edges) for s in pool) > EDGE_BITS
+    pairs = build_pairs(SEED + 2, 400, pool=pool)
+    # vertices past MASK_VERTS are always listed (~90 per pair here): the default 32 entries per
+    # body overflow (and say so), so the list gets room for them
+    sim, a, b = build_simulator(pairs, "cpu", vertex_candidates_per_body=128)
+    k = kernel_pass(sim, a, b)
+    assert k["listed"].all() and not k["errors"].any()
+    x, R = k["x"], Rotation.from_quat(k["q"]).as_matrix()
+    ref = reference([(pool[i], pool[j]) for i, j in zip(pairs["ia"], pairs["ib"])], x[a], R[a], x[b], R[b],
+                    pairs["n"], np.abs(pairs["s"]) + D_EXTRA)
+    delta = pairs["gap"] - ref["d"]
+    found = k["count"] > 0
+    assert not (~found & (delta > BAND)).any() and not (found & (delta < -BAND)).any()
+    sel = ~ref["intersect"] & (delta > BAND)
+    assert sel.sum() > 100  # separated pairs in contact are well sampled
+    assert np.abs(k["depth"][sel] - delta[sel]).max() <= TOL_DEPTH
+    assert _angle(k["normal"][sel], ref["normal"][sel]).max() <= TOL_ANGLE
