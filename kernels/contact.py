@@ -17,8 +17,9 @@ next step looks it up by feature in the previous step's list (``hist_in``).
 """
 import warp as wp
 
-from .geometry import F0, F1, HALF, ShapeGeometry, closest_on_segment, ramp, ramp_slope, support_margin
-from .narrow_phase import KIND_EDGE, KIND_FACE, EdgeHit, edge_vs_edge, vertex_vs_polyhedron
+from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
+from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
+from .narrow_phase import KIND_EDGE, KIND_FACE, crossed_normal, edge_vs_edge, plane_distance, vertex_vs_polyhedron
 
 wp.set_module_options({"enable_backward": False})
 
@@ -141,157 +142,6 @@ class SubGeometry:
 
 
 @wp.func
-def end_margin(v: wp.vec3d, u: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> wp.float64:
-    """Support margin of segment end v (other end u) toward segment b: 0 when the closest point
-    of the segment to b reaches v (where v's own vertex sub-contact takes over)."""
-    q = b0 + closest_on_segment(v, b0, b1) * (b1 - b0)
-    return wp.dot(wp.normalize(u - v), wp.normalize(q - v))
-
-
-@wp.func
-def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64) -> wp.float64:
-    """Weight of an edge-edge sub-contact: 1 away from the edge ends, 0 when its closest points
-    reach an end, where the vertex sub-contact (whose weight rises there) takes over."""
-    w = ramp(end_margin(a0, a1, b0, b1) / blend) * ramp(end_margin(a1, a0, b0, b1) / blend)
-    return w * ramp(end_margin(b0, b1, a0, a1) / blend) * ramp(end_margin(b1, b0, a0, a1) / blend)
-
-
-@wp.struct
-class MarginWithGradient:
-    """end_margin m and its gradient over the four points it depends on (same frame) [1/m]."""
-
-    value: wp.float64
-    dv: wp.vec3d
-    du: wp.vec3d
-    ds0: wp.vec3d
-    ds1: wp.vec3d
-
-
-@wp.func
-def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) -> MarginWithGradient:
-    """m = û·ŵ with U = u − v, W = q − v, q the point of segment s closest to v: dm = gUᵀdU + gWᵀdW,
-    gU = (ŵ − m û)/|U|, gW = (û − m ŵ)/|W|; q = s0 + τ e (e = s1 − s0, τ = (v − s0)·e/e·e) moves
-    with v, s0 and s1 while τ is inside (0, 1), and is an end of s otherwise."""
-    out = MarginWithGradient()
-    e = s1 - s0
-    ee = wp.dot(e, e)
-    tau = wp.dot(v - s0, e) / ee
-    t = wp.clamp(tau, F0, F1)
-    U = u - v
-    W = s0 + t * e - v
-    lu = wp.length(U)
-    lw = wp.max(wp.length(W), wp.float64(1.0e-300))
-    uh = U / lu
-    wh = W / lw
-    m = wp.dot(uh, wh)
-    gu = (wh - m * uh) / lu
-    gw = (uh - m * wh) / lw
-    zero = wp.vec3d(F0, F0, F0)
-    out.value = m
-    out.du = gu
-    out.dv = -gu - gw
-    out.ds0 = zero
-    out.ds1 = zero
-    if tau <= F0:
-        out.ds0 = gw
-    elif tau >= F1:
-        out.ds1 = gw
-    else:
-        c = wp.dot(gw, e) / ee
-        r = c * (v - s0) - wp.float64(2.0) * c * tau * e
-        out.dv = out.dv + c * e
-        out.ds0 = (F1 - tau) * gw - c * e - r
-        out.ds1 = tau * gw + r
-    return out
-
-
-@wp.struct
-class EndWeightGradient:
-    """∂w/∂(segment ends) of edge_end_weight, in the frame of the ends [1/m]."""
-
-    a0: wp.vec3d
-    a1: wp.vec3d
-    b0: wp.vec3d
-    b1: wp.vec3d
-
-
-@wp.func
-def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
-                         blend: wp.float64) -> EndWeightGradient:
-    """Product rule over the four end margins of edge_end_weight (exact away from the kinks of the
-    closest-point clamp)."""
-    m1 = end_margin_gradient(a0, a1, b0, b1)
-    m2 = end_margin_gradient(a1, a0, b0, b1)
-    m3 = end_margin_gradient(b0, b1, a0, a1)
-    m4 = end_margin_gradient(b1, b0, a0, a1)
-    r1 = ramp(m1.value / blend)
-    r2 = ramp(m2.value / blend)
-    r3 = ramp(m3.value / blend)
-    r4 = ramp(m4.value / blend)
-    c1 = ramp_slope(m1.value / blend) / blend * r2 * r3 * r4
-    c2 = ramp_slope(m2.value / blend) / blend * r1 * r3 * r4
-    c3 = ramp_slope(m3.value / blend) / blend * r1 * r2 * r4
-    c4 = ramp_slope(m4.value / blend) / blend * r1 * r2 * r3
-    out = EndWeightGradient()
-    out.a0 = c1 * m1.dv + c2 * m2.du + c3 * m3.ds0 + c4 * m4.ds0
-    out.a1 = c1 * m1.du + c2 * m2.dv + c3 * m3.ds1 + c4 * m4.ds1
-    out.b0 = c1 * m1.ds0 + c2 * m2.ds0 + c3 * m3.dv + c4 * m4.du
-    out.b1 = c1 * m1.ds1 + c2 * m2.ds1 + c3 * m3.du + c4 * m4.dv
-    return out
-
-
-@wp.struct
-class CrossedNormal:
-    valid: int  # 1 when edges a and b have passed through each other
-    n: wp.vec3d  # their common normal, out of A and into B (B's frame)
-    out_b: wp.vec3d  # sum of the normals of b's two faces (B's frame)
-
-
-@wp.func
-def plane_distance(geom: ShapeGeometry, shape: int, p: wp.vec3d) -> wp.float64:
-    """max over the face planes of shape of n_f·p − d_f (shape's frame): negative inside the base
-    polyhedron, minus the distance to its nearest face there [m]."""
-    f0 = geom.face_start[shape]
-    out = wp.float64(-1.0e300)
-    for f in range(geom.face_count[shape]):
-        out = wp.max(out, wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f])
-    return out
-
-
-@wp.func
-def in_normal_cone(n: wp.vec3d, n1: wp.vec3d, n2: wp.vec3d) -> bool:
-    """n lies in the normal cone of an edge with face normals n1, n2 (n ⊥ the edge)."""
-    t = wp.cross(n1, n2)
-    return wp.dot(wp.cross(n1, n), t) >= F0 and wp.dot(wp.cross(n, n2), t) >= F0 and wp.dot(n, n1 + n2) > F0
-
-
-@wp.func
-def crossed_normal(geom: ShapeGeometry, sa: int, sb: int, efa: wp.vec2i, eb: int, a0: wp.vec3d, a1: wp.vec3d,
-                   b0: wp.vec3d, b1: wp.vec3d, eh: EdgeHit, R_ba: wp.quatd) -> CrossedNormal:
-    """Edges a (faces efa of A) and b of B, ends in B's frame, closest points eh: the common normal
-    n = ±unit(d_a × d_b) turned out of A. The edges have passed through each other when n lies in
-    the normal cone of a, −n in that of b (the edges are a touching pair of the two polyhedra's
-    Minkowski difference) and B's closest point lies behind A's along n, (p_b − p_a)·n < 0."""
-    out = CrossedNormal()
-    out.valid = 0
-    fa0 = geom.face_start[sa]
-    fb0 = geom.face_start[sb]
-    efb = geom.edge_f[geom.edge_start[sb] + eb]
-    na1 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[0]])
-    na2 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[1]])
-    n = wp.normalize(wp.cross(a1 - a0, b1 - b0))
-    if wp.dot(n, na1 + na2) < F0:
-        n = -n
-    out.n = n
-    mb1 = geom.face_normal[fb0 + efb[0]]
-    mb2 = geom.face_normal[fb0 + efb[1]]
-    out.out_b = mb1 + mb2
-    if wp.dot(eh.pb - eh.pa, n) < F0 and in_normal_cone(n, na1, na2) and in_normal_cone(-n, mb1, mb2):
-        out.valid = 1
-    return out
-
-
-@wp.func
 def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
                      R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
                      blend: wp.float64) -> SubGeometry:
@@ -362,45 +212,6 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         out.dw_ta = wp.cross(wp.quat_rotate(qb, a0) + xab, g0) + wp.cross(wp.quat_rotate(qb, a1) + xab, g1)
         out.dw_xb = g2 + g3
         out.dw_tb = wp.cross(wp.quat_rotate(qb, b0), g2) + wp.cross(wp.quat_rotate(qb, b1), g3)
-    return out
-
-
-@wp.struct
-class MarginGradient:
-    """Gradient of a support margin m = n·d over the rigid motions of V and P (world frame)."""
-
-    xv: wp.vec3d  # ∂m/∂x_V [1/m]
-    tv: wp.vec3d  # ∂m/∂θ_V [1/rad]
-    xp: wp.vec3d  # ∂m/∂x_P [1/m]
-    tp: wp.vec3d  # ∂m/∂θ_P [1/rad]
-
-
-@wp.func
-def margin_gradient(kind: int, n: wp.vec3d, d: wp.vec3d, e: wp.vec3d, length: wp.float64, r_p: wp.vec3d,
-                    r_q: wp.vec3d) -> MarginGradient:
-    """∂m/∂(x_V, θ_V, x_P, θ_P) of m = n·d, with d fixed in V (d rotates with V) and n the unit
-    vector from V's vertex p to the closest point q of P (distance `length`, r_p = p − x_V,
-    r_q = q − x_P). On a face n is fixed in P; at a vertex of P n = (q − p)/|q − p|; on an edge
-    (unit direction e, fixed in P) n = (I − eeᵀ)(q − p)/|..|, so sliding along e leaves n."""
-    out = MarginGradient()
-    dxn = wp.cross(d, n)
-    zero = wp.vec3d(F0, F0, F0)
-    out.xv = zero
-    out.tv = dxn
-    out.xp = zero
-    out.tp = -dxn
-    if kind == KIND_FACE:
-        return out
-    if kind == KIND_EDGE:
-        k = wp.cross(n, e)
-        g = (wp.dot(d, k) / length) * k
-        out.tp = wp.cross(r_q, g) - wp.dot(d, e) * wp.cross(e, n)
-    else:
-        g = (d - wp.dot(n, d) * n) / length
-        out.tp = wp.cross(r_q, g)
-    out.xv = -g
-    out.tv = dxn - wp.cross(r_p, g)
-    out.xp = g
     return out
 
 

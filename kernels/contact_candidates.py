@@ -50,8 +50,6 @@ def has_bit(bits: wp.uint64, e: int) -> bool:
     return ((bits >> wp.uint64(e)) & wp.uint64(1)) != wp.uint64(0)
 
 
-
-
 @wp.func
 def vertex_candidates(geom: ShapeGeometry, s: int, mask: vec_mask) -> int:
     """Vertices of shape s with no outside bit."""

@@ -7,6 +7,8 @@ Sub-contact scheme (SPEC §3, spheropolyhedra style), all in the frame of one bo
 - edge of A against edge of B where the closest points are strictly interior to both edges, the
   edges are not parallel, and the common normal lies in both edges' normal cones.
 A flat face resting on a face thus carries one sub-contact per vertex in range (a manifold).
+Deep overlap of two edges that have passed through each other: crossed_normal (their common
+normal, out of A) with plane_distance (depth of a point inside a base polyhedron).
 """
 import warp as wp
 
@@ -192,3 +194,54 @@ def vertex_mask(m: vec_mask, k: int) -> wp.uint32:
     if k >= MASK_VERTS:
         return wp.uint32(0)
     return m[k]
+
+
+@wp.struct
+class CrossedNormal:
+    valid: int  # 1 when edges a and b have passed through each other
+    n: wp.vec3d  # their common normal, out of A and into B (B's frame)
+    out_b: wp.vec3d  # sum of the normals of b's two faces (B's frame)
+
+
+@wp.func
+def plane_distance(geom: ShapeGeometry, shape: int, p: wp.vec3d) -> wp.float64:
+    """max over the face planes of shape of n_f·p − d_f (shape's frame): negative inside the base
+    polyhedron, minus the distance to its nearest face there [m]."""
+    f0 = geom.face_start[shape]
+    out = wp.float64(-1.0e300)
+    for f in range(geom.face_count[shape]):
+        out = wp.max(out, wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f])
+    return out
+
+
+@wp.func
+def in_normal_cone(n: wp.vec3d, n1: wp.vec3d, n2: wp.vec3d) -> bool:
+    """n lies in the normal cone of an edge with face normals n1, n2 (n ⊥ the edge)."""
+    t = wp.cross(n1, n2)
+    return wp.dot(wp.cross(n1, n), t) >= F0 and wp.dot(wp.cross(n, n2), t) >= F0 and wp.dot(n, n1 + n2) > F0
+
+
+@wp.func
+def crossed_normal(geom: ShapeGeometry, sa: int, sb: int, efa: wp.vec2i, eb: int, a0: wp.vec3d, a1: wp.vec3d,
+                   b0: wp.vec3d, b1: wp.vec3d, eh: EdgeHit, R_ba: wp.quatd) -> CrossedNormal:
+    """Edges a (faces efa of A) and b of B, ends in B's frame, closest points eh: the common normal
+    n = ±unit(d_a × d_b) turned out of A. The edges have passed through each other when n lies in
+    the normal cone of a, −n in that of b (the edges are a touching pair of the two polyhedra's
+    Minkowski difference) and B's closest point lies behind A's along n, (p_b − p_a)·n < 0."""
+    out = CrossedNormal()
+    out.valid = 0
+    fa0 = geom.face_start[sa]
+    fb0 = geom.face_start[sb]
+    efb = geom.edge_f[geom.edge_start[sb] + eb]
+    na1 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[0]])
+    na2 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[1]])
+    n = wp.normalize(wp.cross(a1 - a0, b1 - b0))
+    if wp.dot(n, na1 + na2) < F0:
+        n = -n
+    out.n = n
+    mb1 = geom.face_normal[fb0 + efb[0]]
+    mb2 = geom.face_normal[fb0 + efb[1]]
+    out.out_b = mb1 + mb2
+    if wp.dot(eh.pb - eh.pa, n) < F0 and in_normal_cone(n, na1, na2) and in_normal_cone(-n, mb1, mb2):
+        out.valid = 1
+    return out

@@ -1,4 +1,4 @@
-"""Hand-over weight gradients (kernels/contact.py) against central differences of the weight itself.
+"""Hand-over weight gradients (kernels/handover.py) against central differences of the weight.
 
 A sub-contact's elastic energy is U = w φ; the kernel adds −φ ∇w to the Hertz force, with ∇w over
 the rigid motions (x_A, θ_A, x_B, θ_B) given analytically for vertex sub-contacts
