@@ -1,7 +1,7 @@
 """Per-step cull of the potential-pair list (SPEC §3): a thread per listed pair drops pairs held by
 an intact bond, pairs whose bounding spheres are apart and pairs split by a face plane (separating
-axis), and queues the rest for the contact kernel, so that its threads all carry a pair that may
-touch (full warps on a GPU)."""
+axis), and queues the rest for the candidate list (contact_candidates), so that its threads all
+carry a pair that may touch (full warps on a GPU)."""
 import warp as wp
 
 from .contact import Bodies, History, PairList, SlotList, pair_frames
