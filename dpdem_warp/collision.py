@@ -3,7 +3,6 @@ the launches of one contact step. No allocation and no host read happen per step
 can be captured in a CUDA graph; overflow and errors are flags checked by the Simulator."""
 from __future__ import annotations
 
-
 import numpy as np
 import warp as wp
 
@@ -64,7 +63,6 @@ class CollisionPipeline:
         self.pairs, self.pairs_new = pairlist(), pairlist()
         v_cap = max(64, int(vertex_candidates_per_body) * n)
         e_cap = max(64, int(edge_candidates_per_body) * n)
-        self.capacity = {"vertex": v_cap, "edge": e_cap}
 
         def history(pool: bool = True):
             h = History()
@@ -186,17 +184,22 @@ class CollisionPipeline:
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
         self.parity = 1 - self.parity
 
+    @property
+    def capacity(self) -> dict:
+        """Entries of the sub-contact list per family."""
+        h = self.hist[0]
+        return {"vertex": h.v_cap, "edge": h.slot.shape[0] - h.v_cap}
+
     def slot_history(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
         """(features, slips) listed for a pair slot by the last contact pass (host copy, by feature)."""
         h = self.hist[self.parity]
-        feat, slip = [], []
-        for s, c in ((h.v_start, h.v_count), (h.e_start, h.e_count)):
-            start, count = int(s.numpy()[slot]), int(c.numpy()[slot])
-            feat.append(h.feature.numpy()[start:start + count])
-            slip.append(h.slip.numpy()[start:start + count])
-        feat, slip = np.concatenate(feat), np.concatenate(slip)
+        feature, slip = h.feature.numpy(), h.slip.numpy()
+        ranges = [(int(s.numpy()[slot]), int(c.numpy()[slot])) for s, c in ((h.v_start, h.v_count),
+                                                                             (h.e_start, h.e_count))]
+        feat = np.concatenate([feature[a:a + n] for a, n in ranges])
+        slips = np.concatenate([slip[a:a + n] for a, n in ranges])
         order = np.argsort(feat)
-        return feat[order].copy(), slip[order].copy()
+        return feat[order], slips[order]
 
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M

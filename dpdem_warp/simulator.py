@@ -191,8 +191,8 @@ class Simulator:
             if e[kc.ERR_POOL_OVERFLOW] & bit:
                 cap = self.collision.capacity[family]
                 raise SimulationError(f"sub-contact list overflow ({family} family, {cap} entries): raise "
-                                      f"{family}_candidates_per_body (now {cap // max(1, self.model.n_bodies)}, "
-                                      ">= 1)")
+                                      f"{family}_candidates_per_body (now {cap // max(1, self.model.n_bodies)}; "
+                                      "an integer >= 1)")
         for p in self.phases:  # e.g. a full breakage log, even when nobody drains it
             if hasattr(p, "check"):
                 p.check(self)

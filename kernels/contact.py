@@ -122,7 +122,6 @@ class SubForce:
 FOUR_THIRDS = wp.constant(wp.float64(4.0) / wp.float64(3.0))
 TWO_THIRDS = wp.constant(wp.float64(2.0) / wp.float64(3.0))
 TWO_FIFTHS = wp.constant(wp.float64(2.0) / wp.float64(5.0))
-THREE_FIFTHS = wp.constant(wp.float64(3.0) / wp.float64(5.0))
 
 
 @wp.struct
@@ -396,12 +395,9 @@ def hertz_stiffness(law: ContactLaw, mp: int, g: SubGeometry) -> wp.float64:
 
 
 @wp.func
-def elastic_energy(estar: wp.float64, g: SubGeometry) -> wp.float64:
-    """Weighted Hertz energy w · 2/5 k_n δ^2.5 of a sub-contact [J]."""
-    if g.valid == 0:
-        return F0
-    kn = FOUR_THIRDS * estar * wp.sqrt(g.rstar)
-    return g.weight * TWO_FIFTHS * kn * g.delta * g.delta * wp.sqrt(g.delta)
+def elastic_energy(law: ContactLaw, mp: int, g: SubGeometry) -> wp.float64:
+    """Weighted Hertz energy w · 2/5 k_n δ^2.5 of a touching sub-contact [J]."""
+    return TWO_FIFTHS * hertz_stiffness(law, mp, g) * g.delta * g.delta * wp.sqrt(g.delta)
 
 
 @wp.func
@@ -472,49 +468,42 @@ def material_pair(bodies: Bodies, law: ContactLaw, p: PairPose) -> int:
 
 
 @wp.func
-def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History, start: int,
-                    count: int, k: int, hist_out: History, e: int):
-    """A touching sub-contact (feature k, pool entry e): its force and torque on both bodies by
-    atomics, its spring δ_s into the entry, its stiffness into the pair's sum. The elastic part is
-    −∇(w φ): w times the Hertz force plus φ times minus the weight's gradient."""
+def entry_pose(bodies: Bodies, pairs: PairList, hist: History, e: int) -> PairPose:
+    """Pose of the pair that owns pool entry e."""
+    return pair_pose(bodies, pairs, hist.slot[e])
+
+
+@wp.func
+def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History,
+                    hist_out: History, e: int):
+    """Sub-contact g of pool entry e, if it touches: its force and torque on both bodies by atomics,
+    its spring δ_s into the entry (found last step among the pair's entries of the same family),
+    its stiffness into the pair's sum. The elastic part is −∇(w φ): w times the Hertz force plus φ
+    times minus the weight's gradient."""
+    if g.valid == 0:
+        return
     slot = hist_out.slot[e]
+    start = hist_in.v_start[slot]
+    count = hist_in.v_count[slot]
+    if e >= hist_out.v_cap:
+        start = hist_in.e_start[slot]
+        count = hist_in.e_count[slot]
     mp = material_pair(bodies, law, p)
     m_eff = wp.float64(1.0) / (bodies.inv_mass[p.a] + bodies.inv_mass[p.b])
     c = g.c
     ra = c - p.xa
     rb = c - p.xb
     v_rel = (bodies.v[p.b] + wp.cross(bodies.w[p.b], rb)) - (bodies.v[p.a] + wp.cross(bodies.w[p.a], ra))
-    sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, find_slip(hist_in, start, count, k))
+    slip_old = find_slip(hist_in, start, count, hist_out.feature[e])
+    sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, slip_old)
     f = sf.f_visc + sf.f_el * g.n
-    phi = elastic_energy(law.estar[mp], g) / g.weight
+    phi = TWO_FIFTHS * sf.f_el * g.delta / g.weight  # unweighted Hertz energy 2/5 k_n δ^2.5
     wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)
     wp.atomic_add(bodies.t, p.b, wp.cross(rb, f) - phi * g.dw_tb)
     wp.atomic_add(bodies.f, p.a, -f - phi * g.dw_xa)
     wp.atomic_add(bodies.t, p.a, -wp.cross(ra, f) - phi * g.dw_ta)
     hist_out.slip[e] = sf.slip
     wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
-
-
-@wp.func
-def vertex_entry(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
-                 hist_out: History, e: int):
-    slot = hist_out.slot[e]
-    p = pair_pose(bodies, pairs, slot)
-    k = hist_out.feature[e]
-    g = vertex_feature(geom, p, k, law.blend)
-    if g.valid == 1:
-        add_entry_force(bodies, law, p, g, hist_in, hist_in.v_start[slot], hist_in.v_count[slot], k, hist_out, e)
-
-
-@wp.func
-def edge_entry(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
-               hist_out: History, e: int):
-    slot = hist_out.slot[e]
-    p = pair_pose(bodies, pairs, slot)
-    k = hist_out.feature[e]
-    g = edge_feature(geom, p, k, law.blend)
-    if g.valid == 1:
-        add_entry_force(bodies, law, p, g, hist_in, hist_in.e_start[slot], hist_in.e_count[slot], k, hist_out, e)
 
 
 # register cap: 146 -> 128 spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on
@@ -524,11 +513,13 @@ def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, 
                           hist_out: History, workers: int):
     """Listed vertex sub-contacts (contact_candidates.list_sub_contacts), `workers` threads each
     taking every workers-th entry: a fixed launch whatever the count (capturable), one thread on
-    CPU (a CPU launch copies the struct arguments per thread, ~70 ns)."""
+    CPU (a CPU launch copies the struct arguments per thread, ~70 ns). Only the vertex path is
+    compiled into it (146 registers uncapped, the edge kernel 246)."""
     j = wp.tid()
     n = wp.min(hist_out.used[0], hist_out.v_cap)
     while j < n:
-        vertex_entry(geom, bodies, law, pairs, hist_in, hist_out, j)
+        p = entry_pose(bodies, pairs, hist_out, j)
+        add_entry_force(bodies, law, p, vertex_feature(geom, p, hist_out.feature[j], law.blend), hist_in, hist_out, j)
         j += workers
 
 
@@ -536,10 +527,11 @@ def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, 
 def edge_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                         hist_out: History, workers: int):
     """Listed edge pairs (entries from v_cap on), as vertex_contact_forces."""
-    j = wp.tid()
-    n = wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
+    j = hist_out.v_cap + wp.tid()
+    n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
     while j < n:
-        edge_entry(geom, bodies, law, pairs, hist_in, hist_out, hist_out.v_cap + j)
+        p = entry_pose(bodies, pairs, hist_out, j)
+        add_entry_force(bodies, law, p, edge_feature(geom, p, hist_out.feature[j], law.blend), hist_in, hist_out, j)
         j += workers
 
 
@@ -560,7 +552,7 @@ def pair_diagnostics(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs
         g = feature_of_pose(geom, p, hist.feature[e], law.blend)
         if g.valid == 1:
             count += 1
-            energy += elastic_energy(law.estar[mp], g) + spring_energy(law, mp, g, hist.slip[e])
+            energy += elastic_energy(law, mp, g) + spring_energy(law, mp, g, hist.slip[e])
             if g.delta > depth:
                 depth = g.delta
                 normal = g.n

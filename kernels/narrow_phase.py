@@ -4,8 +4,9 @@ Sub-contact scheme (SPEC §3, spheropolyhedra style), all in the frame of one bo
 - vertex of A against the whole base polyhedron P_B: its closest feature (face, edge or vertex of
   P_B) gives one sub-contact; inside P_B (deep overlap) the least-penetrated face is taken, so the
   force stays finite and points out of B;
-- edge of A against edge of B where the closest points are strictly interior to both edges, the
-  edges are not parallel, and the common normal lies in both edges' normal cones.
+- edge of A against edge of B where the closest points are strictly interior to both edges and
+  the edges are not parallel (edge_vs_edge); contact.edge_sub_contact measures the crossing point
+  on B's edge against P_A.
 A flat face resting on a face thus carries one sub-contact per vertex in range (a manifold).
 Deep overlap of two edges that have passed through each other: crossed_normal (their common
 normal, out of A) with plane_distance (depth of a point inside a base polyhedron).

@@ -622,7 +622,6 @@ def test_net_force_pushes_bodies_apart(run):
     assert len(bad_sep) == 0 and len(bad_deep) == 0
 
 
-@pytest.mark.parametrize("device", DEVICES)
 def test_crossed_edges_take_the_common_normal(device):
     """Two cubes with crossed 90° edges (A's top edge along x, B's bottom edge along y), pushed
     through each other by D along z: the deepest sub-contact is that edge pair, its normal is the

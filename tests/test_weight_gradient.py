@@ -100,6 +100,8 @@ def gradient_errors(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, a_ids:
         else:
             fine[slot] = fine[slot] + d
     # torques per unit length of the body, so that every slot weighs like a force
+    dw = vec_grad(g.dw_xa[0], g.dw_xa[1], g.dw_xa[2], g.dw_xb[0], g.dw_xb[1], g.dw_xb[2],
+                  g.dw_ta[0], g.dw_ta[1], g.dw_ta[2], g.dw_tb[0], g.dw_tb[1], g.dw_tb[2])
     scale = F0
     diff = F0
     spread = F0
@@ -111,14 +113,6 @@ def gradient_errors(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, a_ids:
             w = la
         scale += wp.abs(grad[c]) / w
         spread += wp.abs(grad[c] - fine[c]) / w
-    dw = vec_grad(g.dw_xa[0], g.dw_xa[1], g.dw_xa[2], g.dw_xb[0], g.dw_xb[1], g.dw_xb[2],
-                  g.dw_ta[0], g.dw_ta[1], g.dw_ta[2], g.dw_tb[0], g.dw_tb[1], g.dw_tb[2])
-    for c in range(12):
-        w = F1
-        if c >= 9:
-            w = lb
-        elif c >= 6:
-            w = la
         diff += wp.abs(dw[c] - grad[c]) / w
     scale = wp.max(scale, wp.float64(1.0e-300))
     err[i, k] = diff / scale
