@@ -506,15 +506,16 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
-# register cap: 146 -> 128 spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on
-# the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)
+# register cap: 146 -> 128 (ptxas, sm_90, at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM
+# instead of 448; measured on the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got
+# slower capped: not capped)
 @wp.kernel(cuda_max_registers=128)
 def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                           hist_out: History, workers: int):
     """Listed vertex sub-contacts (contact_candidates.list_sub_contacts), `workers` threads each
     taking every workers-th entry: a fixed launch whatever the count (capturable), one thread on
     CPU (a CPU launch copies the struct arguments per thread, ~70 ns). Only the vertex path is
-    compiled into it (146 registers uncapped, the edge kernel 246)."""
+    compiled into it (the edge path needs far more registers: 246 for the edge kernel, sm_90)."""
     j = wp.tid()
     n = wp.min(hist_out.used[0], hist_out.v_cap)
     while j < n:
