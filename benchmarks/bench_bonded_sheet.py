@@ -29,6 +29,7 @@ import time
 import numpy as np
 import warp as wp
 
+from cuda_timing import kernel_times
 from dpdem_warp.bonds import BondMaterial, BondSet
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.ice_sheet import add_sheet
@@ -129,6 +130,8 @@ def bench_one(n: int, args, order: str) -> dict:
         split["zero_forces"] = run_phase(lambda: (state.f.zero_(), state.t.zero_()))
         split["broad_phase_check"] = run_phase(lambda: sim.collision.update_pairs(state, bodies, conditional_rebuild=False))
         split["contact"] = run_phase(lambda: sim.collision.contact(bodies, sim.law))
+        if wp.get_device(dev).is_cuda:  # the contact phase per kernel, from CUDA events [s per step]
+            out["contact_kernels_s"] = kernel_times(lambda: sim.collision.contact(bodies, sim.law), k)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
         def integrate():
@@ -206,6 +209,9 @@ def main(argv=None):
         if "random" in rs and "morton" in rs:
             print(f"N≈{int(n)}: Morton order is {rs['random']['step_s'] / rs['morton']['step_s']:.2f}× faster "
                   f"than random order (full step)")
+    for r in results:
+        for name, t in r.get("contact_kernels_s", {}).items():
+            print(f"{r['order']:7s} {r['elements']:>9d} contact kernel {name}: {1e3 * t:.4f} ms")
     print(f"wrote {args.json}")
     return out
 

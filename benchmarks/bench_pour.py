@@ -32,6 +32,7 @@ from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels.broad_phase import rebuild_due
 from dpdem_warp.kernels.integration import integrate_bodies
 from dpdem_warp.simulator import Simulator
+from cuda_timing import kernel_times
 from pile_tile import (REFERENCE_SPEED, TILE_PATH, WALL, add_container, contact_stats, extents, input_pose, load_tile,
                        pile_kinds, pile_material)
 
@@ -101,13 +102,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
     if wp.get_device(device).is_cuda:  # per kernel of the contact phase, from CUDA events [s per step]
-        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-        for _ in range(reps):
-            c.contact(sim.bodies, sim.law)
-        kernels = {}
-        for t in wp.timing_end():
-            kernels.setdefault(t.name, []).append(1e-3 * t.elapsed)
-        res["contact_kernels_s"] = {k: float(np.median(v)) for k, v in kernels.items()}
+        res["contact_kernels_s"] = kernel_times(lambda: c.contact(sim.bodies, sim.law), reps)
 
     def integrate():
         for _ in range(reps):

@@ -54,7 +54,7 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from .kernels import bond as kb
-from .kernels.broad_phase import BondAdjacency
+from .kernels.broad_phase import BondAdjacency, ContactHandover
 
 PLACEMENTS = ("corners", "moment")
 LOG_FIELDS = ("time", "step", "bond", "point", "point_index", "body_i", "body_j", "mode", "x", "y", "z",
@@ -477,8 +477,8 @@ class BondPhase:
         if self.n_bonds == 0:
             return
         wp.launch(kb.bond_forces, self.n_bonds,
-                  [sim.bodies, self.arrays, self.law, self.breaklog, sim.step_counter, self.diag_off],
-                  device=self.device)
+                  [sim.bodies, self.arrays, self.law, self.breaklog, sim.step_counter, self.diag_off,
+                   sim.collision.handover], device=self.device)
 
     def time_step_limit(self, sim=None) -> float:
         """Stable time step of the bond springs [s] (module docstring)."""
@@ -578,7 +578,7 @@ class BondPhase:
     def _probe_launch(self, state):
         """Run the kernel with diagnostics on, nothing failing and the forces going to scratch
         arrays; returns the (cached, device) BondDiag and the scratch Bodies."""
-        from .kernels.contact import Bodies
+        from .kernels.contact import Bodies, SlotList
 
         if getattr(self, "_probe_cache", None) is None:
             P, nb = max(self.n_points, 1), max(self.n_bonds, 1)
@@ -602,15 +602,20 @@ class BondPhase:
             log.totals = wp.zeros(kb.N_TOT, dtype=wp.int32, device=self.device)
             for k in ("step", "bond", "point", "mode", "pos", "sigma", "tau", "energy"):
                 setattr(log, k, getattr(self.breaklog, k))
-            self._probe_cache = (d, bodies, law, log)
-        d, bodies, law, log = self._probe_cache
+            handover = ContactHandover()  # nothing fails in a probe: no pair to hand over
+            handover.bond_slot = wp.full(nb, -1, dtype=wp.int32, device=self.device)
+            handover.listed = SlotList()
+            handover.listed.slot = wp.zeros(1, dtype=wp.int32, device=self.device)
+            handover.listed.n = wp.zeros(1, dtype=wp.int32, device=self.device)
+            self._probe_cache = (d, bodies, law, log, handover)
+        d, bodies, law, log, handover = self._probe_cache
         bodies.x, bodies.q, bodies.v, bodies.w = state.x, state.q, state.v, state.w
         for k in ("sigma", "tau", "strain", "force", "pos", "sigma_f", "tau_f", "energy", "normal"):
             getattr(d, k).zero_()  # broken points are not written
         bodies.f.zero_()
         bodies.t.zero_()
         if self.n_bonds:
-            wp.launch(kb.bond_forces, self.n_bonds, [bodies, self.arrays, law, log, self._dummy_step, d],
+            wp.launch(kb.bond_forces, self.n_bonds, [bodies, self.arrays, law, log, self._dummy_step, d, handover],
                       device=self.device)
         return d, bodies
 

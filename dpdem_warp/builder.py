@@ -32,11 +32,20 @@ def quat_to_matrix(q) -> np.ndarray:
     return Rotation.from_quat(np.asarray(q, dtype=float)).as_matrix()
 
 
+def vertex_edge_bits(s: ConvexShape) -> np.ndarray:
+    """Per vertex of s: bit e set for each edge e < 64 that ends at it (uint64)."""
+    out = np.zeros(len(s.vertices), dtype=np.uint64)
+    for e, (a, b) in enumerate(np.asarray(s.edges)[:64]):
+        out[a] |= np.uint64(1) << np.uint64(e)
+        out[b] |= np.uint64(1) << np.uint64(e)
+    return out
+
+
 def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     """Pack host shapes into the device ShapeGeometry struct-of-arrays."""
     g = ShapeGeometry()
     vs, fs, es = [0], [0], [0]
-    verts, fn, fd, fvs, fvc, fvi, ev, ef, cen, half = [], [], [], [], [], [], [], [], [], []
+    verts, fn, fd, fvs, fvc, fvi, ev, ef, ve, cen, half = [], [], [], [], [], [], [], [], [], [], []
     for s in shapes:
         verts.append(s.vertices)
         fn.append(s.face_normals)
@@ -47,6 +56,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
             fvi.append(np.asarray(face, dtype=np.int32))
         ev.append(s.edges)
         ef.append(s.edge_faces)
+        ve.append(vertex_edge_bits(s))
         lo, hi = s.vertices.min(axis=0), s.vertices.max(axis=0)
         cen.append(0.5 * (lo + hi))
         half.append(0.5 * (hi - lo))
@@ -70,6 +80,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     g.face_vidx = arr(np.concatenate(fvi), wp.int32)
     g.edge_v = arr(np.concatenate(ev).astype(np.int32), wp.vec2i)
     g.edge_f = arr(np.concatenate(ef).astype(np.int32), wp.vec2i)
+    g.vert_edges = arr(np.concatenate(ve), wp.uint64)
     g.aabb_center = arr(cen, wp.vec3d)
     g.aabb_half = arr(half, wp.vec3d)
     return g

@@ -9,7 +9,7 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import list_sub_contacts
+from .kernels.contact_candidates import EDGE_BITS, EDGE_PAIR_KERNELS, EdgeWork, list_sub_contacts, reserve_edge_pairs
 from .kernels.pair_cull import cull_pairs
 
 
@@ -19,7 +19,8 @@ class CollisionPipeline:
     skin: margin added to bounding spheres when listing pairs [m]; rebuild_interval: steps between
     list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
     per body; vertex_candidates_per_body, edge_candidates_per_body: entries per body of the
-    per-step sub-contact list (it holds the tangential history too; pool = N × each, per family).
+    per-step sub-contact list (it holds the tangential history too; pool = N × each, per family);
+    the edge one also sizes the edge-pair work list (contact_candidates.EdgeWork).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     """
 
@@ -86,6 +87,16 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
+        self.edge_work = EdgeWork()  # one item per (kept pair, candidate edge of A); sized as the edge family
+        for name, dtype in (("slot", wp.int32), ("edge", wp.int32), ("passed", wp.uint64), ("offset", wp.int32)):
+            setattr(self.edge_work, name, wp.zeros(e_cap, dtype=dtype, device=dev))
+        self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
+        self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
+        # shapes of more than EDGE_BITS edges take a slower path, compiled in only if the model has one
+        self.edge_pair_kernels = EDGE_PAIR_KERNELS[int(model.geometry.edge_count.numpy().max()) > EDGE_BITS]
+        self.edge_work.passing = SlotList()
+        self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.passing.n = wp.zeros(1, dtype=wp.int32, device=dev)
         # the per-step pair and sub-contact kernels are fixed launches of `workers` threads that loop
         # over their lists (capturable whatever the counts): enough to fill a GPU; one on CPU, where
         # every thread of a launch copies the kernel's struct arguments
@@ -105,6 +116,9 @@ class CollisionPipeline:
         self.diag.energy = wp.zeros(1, dtype=wp.float64, device=dev)
         self.adjacency = model.extras.get("bond_adjacency") or self._empty_adjacency(n)
         self.bond_intact = model.extras.get("bond_intact") or wp.zeros(1, dtype=wp.int32, device=dev)
+        self.handover = bp.ContactHandover()  # the bond kernel lists the pair of a bond that fully failed
+        self.handover.bond_slot = wp.full(self.bond_intact.shape[0], -1, dtype=wp.int32, device=dev)
+        self.handover.listed = self.listed
         self.n_rebuilds = 0
 
     def _empty_adjacency(self, n):
@@ -146,10 +160,12 @@ class CollisionPipeline:
         self.steps_since.zero_()
 
     def relist(self) -> None:
-        """Rebuild the compact list of occupied slots from the pair list (after a rebuild, or after
-        the pair list was written from outside: a restart, a test)."""
+        """Rebuild the compact list of occupied slots from the pair list, bonded pairs left out
+        (after a rebuild, or after the pair list was written from outside: a restart, a test)."""
         self.listed.n.zero_()
-        wp.launch(bp.list_slots, self.model.n_bodies, [self.pairs, self.listed], device=self.model.device)
+        self.handover.bond_slot.fill_(-1)
+        wp.launch(bp.list_slots, self.model.n_bodies, [self.pairs, self.bond_intact, self.handover],
+                  device=self.model.device)
 
     def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
         """Flag a rebuild (device-side) when the interval elapsed or a body moved more than skin/2,
@@ -174,8 +190,16 @@ class CollisionPipeline:
             w = min(capacity, self.workers)
             wp.launch(kernel, w, [*args, w], device=dev)
 
-        launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, self.bond_intact, h_out, self.touching])
-        launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, h_out, self.errors])
+        launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, h_out, self.touching])
+        work = self.edge_work
+        work.n.zero_()
+        work.passing.n.zero_()
+        items = work.slot.shape[0]
+        launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, h_out, work, self.errors])
+        count_edge_pairs, write_edge_pairs = self.edge_pair_kernels
+        launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
+        launch(reserve_edge_pairs, pairs, [self.touching, h_out, self.errors])
+        launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         if self.diagnostics_on:
@@ -186,9 +210,9 @@ class CollisionPipeline:
 
     @property
     def capacity(self) -> dict:
-        """Entries of the sub-contact list per family."""
+        """Entries of the sub-contact list per family, and items of the edge-pair work list."""
         h = self.hist[0]
-        return {"vertex": h.v_cap, "edge": h.slot.shape[0] - h.v_cap}
+        return {"vertex": h.v_cap, "edge": h.slot.shape[0] - h.v_cap, "edge_work": self.edge_work.slot.shape[0]}
 
     def slot_history(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
         """(features, slips) listed for a pair slot by the last contact pass (host copy, by feature)."""

@@ -47,7 +47,9 @@ SCHEMA: dict[str, dict[str, Key]] = {
         "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
         "vertex_candidates_per_body": Key(int, 32, "", ">= 1", "vertex sub-contact list entries per body (they "
                                           "hold the tangential history)", lambda v: v >= 1),
-        "edge_candidates_per_body": Key(int, 32, "", ">= 1", "edge-pair sub-contact list entries per body",
+        "edge_candidates_per_body": Key(int, 32, "", ">= 1", "edge-pair sub-contact list entries per body; also "
+                                        "the items per body of the edge-pair work list (one per touching "
+                                        "pair and candidate edge of its first body)",
                                         lambda v: v >= 1),
     },
     "materials": {

@@ -187,12 +187,15 @@ class Simulator:
         if e[kc.ERR_PAIR_OVERFLOW]:
             raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
                                   f"more than max_pairs_per_body={self.collision.M}; raise it")
-        for bit, family in ((1, "vertex"), (2, "edge")):
+        overflows = ((1, "vertex", "vertex", "sub-contact list overflow (vertex family, {} entries)"),
+                     (2, "edge", "edge", "sub-contact list overflow (edge family, {} entries)"),
+                     (4, "edge_work", "edge", "edge-pair work list overflow ({} items, one per candidate edge of "
+                                              "a touching pair)"))
+        for bit, buffer, family, what in overflows:
             if e[kc.ERR_POOL_OVERFLOW] & bit:
-                cap = self.collision.capacity[family]
-                raise SimulationError(f"sub-contact list overflow ({family} family, {cap} entries): raise "
-                                      f"{family}_candidates_per_body (now {cap // max(1, self.model.n_bodies)}; "
-                                      "an integer >= 1)")
+                cap = self.collision.capacity[buffer]
+                raise SimulationError(f"{what.format(cap)}: raise {family}_candidates_per_body (now "
+                                      f"{cap // max(1, self.model.n_bodies)}; an integer >= 1)")
         for p in self.phases:  # e.g. a full breakage log, even when nobody drains it
             if hasattr(p, "check"):
                 p.check(self)

@@ -35,6 +35,7 @@ but cannot create a strain at rest (d_k is exactly zero when q_rel = 1 and δ = 
 """
 import warp as wp
 
+from .broad_phase import ContactHandover
 from .contact import FLAG_DYNAMIC, Bodies
 from .geometry import F0, F1, HALF
 
@@ -150,6 +151,7 @@ def bond_forces(
     log: BreakLog,
     step: wp.array(dtype=wp.int32),
     diag: BondDiag,
+    handover: ContactHandover,
 ):
     b = wp.tid()
     mask = B.mask[b]
@@ -294,6 +296,9 @@ def bond_forces(
         wp.atomic_add(log.totals, TOT_POINTS, lost)
         if left == 0:
             wp.atomic_add(log.totals, TOT_BONDS, 1)
+            pair_slot = handover.bond_slot[b]  # contact takes the pair over from the next step on
+            if pair_slot >= 0:
+                handover.listed.slot[wp.atomic_add(handover.listed.n, 0, 1)] = pair_slot
 
 
 # ----------------------------------------------------------------------------- virtual-test helpers

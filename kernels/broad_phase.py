@@ -23,6 +23,16 @@ class BondAdjacency:
     bond: wp.array(dtype=wp.int32)  # the bond's index
 
 
+@wp.struct
+class ContactHandover:
+    """How a fully failed bond hands its pair to contact: per bond its slot in the pair list (-1:
+    none), and the slots the cull visits, to which the bond kernel appends that slot (pairs held
+    by an intact bond are left out of them at the rebuild)."""
+
+    bond_slot: wp.array(dtype=wp.int32)
+    listed: SlotList
+
+
 @wp.kernel
 def rebuild_due(steps_since: wp.array(dtype=wp.int32), interval: int, cond: wp.array(dtype=wp.int32)):
     """Single thread: ask for a rebuild when the interval has elapsed."""
@@ -140,12 +150,29 @@ def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carrie
 
 
 @wp.kernel
-def list_slots(pairs: PairList, listed: SlotList):
-    """Thread per body: append its occupied slots to the compact list (listed.n zeroed before)."""
+def list_slots(pairs: PairList, bond_intact: wp.array(dtype=wp.int32), handover: ContactHandover):
+    """Thread per body: append its occupied slots to the compact list (handover.listed, n zeroed
+    before), except those of pairs held by an intact bond; note each bond's slot (bond_slot set
+    to -1 before)."""
     i = wp.tid()
     n = pairs.count[i]
-    if n == 0:
+    m = int(0)
+    for k in range(n):
+        s = i * pairs.max_per_body + k
+        bnd = pairs.bond[s]
+        if bnd >= 0:
+            handover.bond_slot[bnd] = s
+            if bond_intact[bnd] == 0:
+                m += 1
+        else:
+            m += 1
+    if m == 0:
         return
-    base = wp.atomic_add(listed.n, 0, n)
-    for s in range(n):
-        listed.slot[base + s] = i * pairs.max_per_body + s
+    base = wp.atomic_add(handover.listed.n, 0, m)
+    m = int(0)
+    for k in range(n):
+        s = i * pairs.max_per_body + k
+        bnd = pairs.bond[s]
+        if bnd < 0 or bond_intact[wp.max(bnd, 0)] == 0:
+            handover.listed.slot[base + m] = s
+            m += 1

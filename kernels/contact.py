@@ -24,7 +24,8 @@ from .narrow_phase import KIND_EDGE, KIND_FACE, crossed_normal, edge_vs_edge, pl
 wp.set_module_options({"enable_backward": False})
 
 ERR_PAIR_OVERFLOW = 0
-ERR_POOL_OVERFLOW = 1  # bit 1: vertex family, bit 2: edge family
+ERR_POOL_OVERFLOW = 1  # bit 1: vertex family, bit 2: edge family, bit 4: edge-pair work list
+ERR_EDGE_WORK_BIT = wp.constant(4)
 ERR_NAN_BODY = 2
 ERR_NAN_STEP = 3
 N_ERR = 4

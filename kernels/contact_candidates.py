@@ -3,12 +3,22 @@ touch, listed for the per-feature force kernels (contact.vertex_contact_forces a
 contact.edge_contact_forces). Features that cannot touch are dropped by exact tests: a vertex
 with an outside bit (farther than the gap outside one face plane of the other body), an edge of B
 whose two ends share an outside plane of A, edges out of the other body's bounding reach, and edge
-pairs whose closest points are not interior to both edges (edge_vs_edge)."""
+pairs whose closest points are not interior to both edges or lie outside face planes as
+edge_pair_may_touch states.
+
+Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
+loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex candidates,
+candidate edges of both bodies, one work item per candidate edge of A), count_edge_pairs (thread
+per item: its passing edges of B, as bits, and its place in the pair's range), reserve_edge_pairs
+(thread per pair: the range in the pool) and write_edge_pairs (thread per item with a pass, about
+1 in 10). A pair's entries of one family stay contiguous, in no particular order
+(contact.find_slip searches them)."""
 import warp as wp
 
-from .contact import ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
+from .contact import ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import edge_vs_edge, outside_masks, vec_mask, vertex_mask
+from .narrow_phase import (OUTSIDE_BITS, edge_vs_edge, outside_bits, outside_masks, outside_sets, vec_mask,
+                           vertex_mask)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -23,14 +33,11 @@ def edge_near(p0: wp.vec3d, p1: wp.vec3d, centre: wp.vec3d, reach: wp.float64) -
 
 
 @wp.func
-def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, R_ab: wp.quatd, t_ab: wp.vec3d,
-                     reach_b: wp.float64) -> bool:
-    """Edge ea of A (mapped into B's frame) comes within reach_b of B's centre."""
+def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, t_ba: wp.vec3d, reach_b: wp.float64) -> bool:
+    """Edge ea of A comes within reach_b of B's centre (t_ba, A's frame)."""
     eva = geom.edge_v[geom.edge_start[sa] + ea]
     va0 = geom.vert_start[sa]
-    a0 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[0]]) + t_ab
-    a1 = wp.quat_rotate(R_ab, geom.vert[va0 + eva[1]]) + t_ab
-    return edge_near(a0, a1, wp.vec3d(F0, F0, F0), reach_b)
+    return edge_near(geom.vert[va0 + eva[0]], geom.vert[va0 + eva[1]], t_ba, reach_b)
 
 
 @wp.func
@@ -51,13 +58,21 @@ def has_bit(bits: wp.uint64, e: int) -> bool:
 
 
 @wp.func
-def vertex_candidates(geom: ShapeGeometry, s: int, mask: vec_mask) -> int:
-    """Vertices of shape s with no outside bit."""
-    n = int(0)
-    for k in range(geom.vert_count[s]):
-        if vertex_mask(mask, k) == wp.uint32(0):
-            n += 1
-    return n
+def vertex_free(out: wp.uint64, k: int) -> bool:
+    """Vertex k is a candidate: no outside bit (vertices past OUTSIDE_BITS have none)."""
+    if k >= OUTSIDE_BITS:
+        return True
+    return not has_bit(out, k)
+
+
+@wp.func
+def free_count(n: int, out: wp.uint64) -> int:
+    """Candidates among n vertices with outside bits out."""
+    c = int(0)
+    for k in range(n):
+        if vertex_free(out, k):
+            c += 1
+    return c
 
 
 @wp.func
@@ -77,118 +92,275 @@ def write_entry(hist: History, e: int, slot: int, k: int):
     hist.slip[e] = wp.vec3d(F0, F0, F0)
 
 
-EDGE_BUF = 32  # edge pairs of one pair kept in registers by the counting pass (more: a second pass)
-vec_edge_buf = wp.types.vector(length=EDGE_BUF, dtype=wp.int32)
-
-
 @wp.struct
-class EdgePairs:
-    n: int  # edge pairs that passed
-    k: vec_edge_buf  # features of the first EDGE_BUF of them
+class EdgeWork:
+    """Work list of the edge-pair listing: one item per (pair, candidate edge of A), so that the
+    edge_vs_edge tests of a pair are spread over threads; near_b holds per pair slot the candidate
+    edges of B (bits, edges < EDGE_BITS)."""
+
+    slot: wp.array(dtype=wp.int32)  # per item: its pair slot
+    edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
+    passed: wp.array(dtype=wp.uint64)  # per item: bit eb set when (ea, eb) passed (eb < EDGE_BITS)
+    offset: wp.array(dtype=wp.int32)  # per item: its first entry within the pair's edge range
+    near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
+    n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
+    passing: SlotList  # the items with a passed pair (`slot` holds item indices; n zeroed before)
 
 
 @wp.func
-def edge_pairs(geom: ShapeGeometry, p: PairPose, bits_a: wp.uint64, bits_b: wp.uint64, mask_b: vec_mask,
-               reach_a: wp.float64, reach_b: wp.float64, hist: History, slot: int, base: int, fit: int) -> EdgePairs:
-    """Edge pairs of candidate edges whose closest points are interior to both edges (edge_vs_edge,
-    the first test of contact.edge_sub_contact; about 1 in 7 of the candidate pairs in a dense
-    pile): counted and the first EDGE_BUF kept, or with base >= 0 the first `fit` written from
-    entry base on."""
-    sa = p.sa
-    sb = p.sb
-    nva = geom.vert_count[sa]
-    nvb = geom.vert_count[sb]
-    neb = geom.edge_count[sb]
-    va0 = geom.vert_start[sa]
-    vb0 = geom.vert_start[sb]
-    out = EdgePairs()
-    out.n = 0
-    for ea in range(geom.edge_count[sa]):
-        near_a = bool(False)
-        if ea < EDGE_BITS:
-            near_a = has_bit(bits_a, ea)
-        else:
-            near_a = a_edge_candidate(geom, sa, ea, p.fr.R_ab, p.fr.t_ab, reach_b)
-        if near_a:
-            eva = geom.edge_v[geom.edge_start[sa] + ea]
-            a0 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[0]]) + p.fr.t_ab
-            a1 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[1]]) + p.fr.t_ab
-            for eb in range(neb):
-                near_b = bool(False)
-                if eb < EDGE_BITS:
-                    near_b = has_bit(bits_b, eb)
-                else:
-                    near_b = b_edge_candidate(geom, sb, eb, mask_b, p.fr.t_ab, reach_a)
-                if near_b:
-                    evb = geom.edge_v[geom.edge_start[sb] + eb]
-                    if edge_vs_edge(a0, a1, geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]]).valid == 1:
-                        k = nva + nvb + ea * neb + eb
-                        if base >= 0:
-                            if out.n < fit:
-                                write_entry(hist, base + out.n, slot, k)
-                        elif out.n < EDGE_BUF:
-                            out.k[out.n] = k
-                        out.n += 1
-    return out
+def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, reach_b: wp.float64) -> bool:
+    """Edge ea of A is a candidate: its bit, or the reach test beyond EDGE_BITS."""
+    if ea < EDGE_BITS:
+        return has_bit(bits_a, ea)
+    return a_edge_candidate(geom, p.sa, ea, p.fr.t_ba, reach_b)
 
 
 @wp.func
-def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, hist: History,
+def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, hist: History, work: EdgeWork,
               errors: wp.array(dtype=wp.int32)):
+    """One pair: its vertex candidates into the pool, its candidate edges of A into the edge-pair
+    work list (items), those of B into work.near_b."""
     p = pair_pose(bodies, pairs, slot)
     sa = p.sa
     sb = p.sb
     gap = geom.radius[sa] + geom.radius[sb]
-    mask_a = outside_masks(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
-    mask_b = outside_masks(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap)
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
+    out_a = outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
+    ob = outside_sets(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap)
+    out_b = ob.verts
+    nea = geom.edge_count[sa]
     reach_a = geom.bound[sa] - geom.radius[sa] + gap
     reach_b = geom.bound[sb] - geom.radius[sb] + gap
-    bits_a = wp.uint64(0)
-    for ea in range(wp.min(geom.edge_count[sa], EDGE_BITS)):
-        if a_edge_candidate(geom, sa, ea, p.fr.R_ab, p.fr.t_ab, reach_b):
-            bits_a = bits_a | (wp.uint64(1) << wp.uint64(ea))
-    bits_b = wp.uint64(0)
+    bits_b = wp.uint64(0)  # B's candidate edges: not wholly outside a plane of A, within A's reach
+    vb0 = geom.vert_start[sb]
     for eb in range(wp.min(geom.edge_count[sb], EDGE_BITS)):
-        if b_edge_candidate(geom, sb, eb, mask_b, p.fr.t_ab, reach_a):
-            bits_b = bits_b | (wp.uint64(1) << wp.uint64(eb))
+        if not has_bit(ob.edges, eb):
+            evb = geom.edge_v[geom.edge_start[sb] + eb]
+            if edge_near(geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]], p.fr.t_ab, reach_a):
+                bits_b = bits_b | (wp.uint64(1) << wp.uint64(eb))
+    work.near_b[slot] = bits_b
+    bits_a = wp.uint64(0)
+    n_a = int(0)
+    if bits_b != wp.uint64(0) or geom.edge_count[sb] > EDGE_BITS:  # else no edge pair: no items
+        for ea in range(nea):
+            if ea < EDGE_BITS:
+                if a_edge_candidate(geom, sa, ea, p.fr.t_ba, reach_b):
+                    bits_a = bits_a | (wp.uint64(1) << wp.uint64(ea))
+                    n_a += 1
+            elif a_edge_candidate(geom, sa, ea, p.fr.t_ba, reach_b):
+                n_a += 1
 
-    n_v = vertex_candidates(geom, sa, mask_a) + vertex_candidates(geom, sb, mask_b)
-    v = reserve(hist, 0, n_v, hist.v_cap, errors)
+    v = reserve(hist, 0, free_count(nva, out_a) + free_count(nvb, out_b), hist.v_cap, errors)
     hist.v_start[slot] = v[0]
     hist.v_count[slot] = v[1]
     m = int(0)
     for k in range(nva + nvb):
         free = bool(False)
         if k < nva:
-            free = vertex_mask(mask_a, k) == wp.uint32(0)
+            free = vertex_free(out_a, k)
         else:
-            free = vertex_mask(mask_b, k - nva) == wp.uint32(0)
+            free = vertex_free(out_b, k - nva)
         if free and m < v[1]:
             write_entry(hist, v[0] + m, slot, k)
             m += 1
 
-    ep = edge_pairs(geom, p, bits_a, bits_b, mask_b, reach_a, reach_b, hist, slot, -1, 0)
-    r = reserve(hist, 1, ep.n, hist.slot.shape[0] - hist.v_cap, errors)
-    hist.e_start[slot] = hist.v_cap + r[0]
-    hist.e_count[slot] = r[1]
-    if ep.n <= EDGE_BUF:
-        for m in range(r[1]):
-            write_entry(hist, hist.v_cap + r[0] + m, slot, ep.k[m])
-    else:
-        edge_pairs(geom, p, bits_a, bits_b, mask_b, reach_a, reach_b, hist, slot, hist.v_cap + r[0], r[1])
+    if n_a == 0:
+        return
+    base = wp.atomic_add(work.n, 0, n_a)
+    fit = wp.clamp(work.slot.shape[0] - base, 0, n_a)
+    if fit < n_a:
+        wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
+    m = int(0)
+    for ea in range(nea):
+        if m < fit and a_edge_near(geom, p, ea, bits_a, reach_b):
+            work.slot[base + m] = slot
+            work.edge[base + m] = ea
+            m += 1
 
 
-# register cap: 214 -> 128 spills ~0.6 kB but doubles the resident threads (288 -> 512 per SM);
-# measured on the H100, 1e5-body settled pile: 3.26 -> 2.55 ms
-@wp.kernel(cuda_max_registers=128)
+@wp.struct
+class EdgeItem:
+    """An item of the edge-pair work list with its pair and A's edge in B's frame."""
+
+    slot: int
+    ea: int
+    p: PairPose
+    a0: wp.vec3d
+    a1: wp.vec3d
+
+
+@wp.func
+def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, i: int) -> EdgeItem:
+    out = EdgeItem()
+    out.slot = work.slot[i]
+    out.ea = work.edge[i]
+    out.p = pair_pose(bodies, pairs, out.slot)
+    sa = out.p.sa
+    eva = geom.edge_v[geom.edge_start[sa] + out.ea]
+    va0 = geom.vert_start[sa]
+    out.a0 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[0]]) + out.p.fr.t_ab
+    out.a1 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab
+    return out
+
+
+@wp.func
+def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
+    """p (shape's frame) lies more than margin outside some face plane of the shape."""
+    f0 = geom.face_start[shape]
+    for f in range(geom.face_count[shape]):
+        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
+            return True
+    return False
+
+
+@wp.func
+def edge_pair_may_touch(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
+    """Exact pre-tests of contact.edge_sub_contact for A's edge and edge eb of B: the closest
+    points are interior to both edges (edge_vs_edge; about 1 in 7 candidate pairs of a dense pile
+    pass), and not [B's point more than the gap outside a face plane of A (then its distance to
+    P_A exceeds the gap) while A's point is outside a face plane of B (so the edges have not
+    passed through each other)]; the second test drops 60% of what the first keeps."""
+    sa = it.p.sa
+    sb = it.p.sb
+    evb = geom.edge_v[geom.edge_start[sb] + eb]
+    vb0 = geom.vert_start[sb]
+    eh = edge_vs_edge(it.a0, it.a1, geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]])
+    if eh.valid == 0:
+        return False
+    gap = geom.radius[sa] + geom.radius[sb]
+    if beyond_a_plane(geom, sa, wp.quat_rotate(it.p.fr.R_ba, eh.pb) + it.p.fr.t_ba, gap):
+        return not beyond_a_plane(geom, sb, eh.pa, F0)
+    return True
+
+
+@wp.func
+def far_edge_pairs(geom: ShapeGeometry, it: EdgeItem, hist: History, e: int, end: int, k0: int) -> int:
+    """Edges of B past EDGE_BITS (no candidate bits): tested one by one. Counts the pairs that
+    pass; with end > e also writes them from entry e on (up to end)."""
+    sa = it.p.sa
+    sb = it.p.sb
+    gap = geom.radius[sa] + geom.radius[sb]
+    mask_b = outside_masks(geom, sb, sa, it.p.fr.R_ba, it.p.fr.t_ba, gap)
+    reach_a = geom.bound[sa] - geom.radius[sa] + gap
+    n = int(0)
+    for eb in range(EDGE_BITS, geom.edge_count[sb]):
+        if b_edge_candidate(geom, sb, eb, mask_b, it.p.fr.t_ab, reach_a) and edge_pair_may_touch(geom, it, eb):
+            if e + n < end:
+                write_entry(hist, e + n, it.slot, k0 + eb)
+            n += 1
+    return n
+
+
+@wp.func
+def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, neb: int) -> wp.uint64:
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge."""
+    passed = wp.uint64(0)
+    for eb in range(wp.min(neb, EDGE_BITS)):
+        if (near_b >> wp.uint64(eb)) == wp.uint64(0):
+            break
+        if has_bit(near_b, eb):
+            if edge_pair_may_touch(geom, it, eb):
+                passed = passed | (wp.uint64(1) << wp.uint64(eb))
+    return passed
+
+
+@wp.func
+def bit_count(bits: wp.uint64) -> int:
+    n = int(0)
+    b = bits
+    while b != wp.uint64(0):
+        b = b & (b - wp.uint64(1))
+        n += 1
+    return n
+
+
+@wp.func
+def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: int, k0: int, neb: int) -> int:
+    """Write the pairs of the passed bits from entry e on (up to end); returns the next entry."""
+    out = e
+    for eb in range(wp.min(neb, EDGE_BITS)):
+        if (passed >> wp.uint64(eb)) == wp.uint64(0):
+            break
+        if has_bit(passed, eb):
+            if out < end:
+                write_entry(hist, out, slot, k0 + eb)
+            out += 1
+    return out
+
+
+def edge_pair_kernels(far: bool):
+    """The count and write kernels of the edge-pair work list. far: include the path for shapes of
+    more than EDGE_BITS edges (compiled only for models that have one: it doubles the registers)."""
+
+    suffix = "_far" if far else ""
+
+    @wp.kernel(name=f"count_edge_pairs{suffix}", module="unique", enable_backward=False)
+    def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
+                         workers: int):
+        """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes
+        as bits, and take the item's place in its pair's range (hist.e_count, zeroed by the cull)."""
+        i = wp.tid()
+        while i < wp.min(work.n[0], work.slot.shape[0]):
+            it = edge_item(geom, bodies, pairs, work, i)
+            neb = geom.edge_count[it.p.sb]
+            passed = bit_pairs(geom, it, work.near_b[it.slot], neb)
+            n = bit_count(passed)
+            if wp.static(far):
+                if neb > EDGE_BITS:
+                    n += far_edge_pairs(geom, it, hist, 0, 0, 0)
+            work.passed[i] = passed
+            if n > 0:
+                work.offset[i] = wp.atomic_add(hist.e_count, it.slot, n)
+                work.passing.slot[wp.atomic_add(work.passing.n, 0, 1)] = i
+            i += workers
+
+    @wp.kernel(name=f"write_edge_pairs{suffix}", module="unique", enable_backward=False)
+    def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
+                         workers: int):
+        """Items of the edge-pair work list with a passed pair: write those into the pair's range."""
+        j = wp.tid()
+        while j < work.passing.n[0]:
+            i = work.passing.slot[j]
+            slot = work.slot[i]
+            sa = bodies.shape[slot / pairs.max_per_body]
+            sb = bodies.shape[pairs.other[slot]]
+            neb = geom.edge_count[sb]
+            end = hist.e_start[slot] + hist.e_count[slot]
+            k0 = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * neb
+            e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0, neb)
+            if wp.static(far):
+                if neb > EDGE_BITS:
+                    far_edge_pairs(geom, edge_item(geom, bodies, pairs, work, i), hist, e, end, k0)
+            j += workers
+
+    return count_edge_pairs, write_edge_pairs
+
+
+@wp.kernel
 def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist: History,
-                      errors: wp.array(dtype=wp.int32), workers: int):
-    """Pairs kept by the cull (workers: as contact.vertex_contact_forces): their candidate features
-    into this step's list (hist.used zeroed before); entries that do not fit are dropped and
-    flagged (ERR_POOL_OVERFLOW)."""
+                      work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
+    """Pairs kept by the cull (workers: as contact.vertex_contact_forces): vertex candidates into
+    this step's list (hist.used zeroed before), candidate edges into the edge-pair work list
+    (work.n zeroed before); entries or items that do not fit are dropped and flagged
+    (ERR_POOL_OVERFLOW)."""
     i = wp.tid()
     while i < touching.n[0]:
-        list_pair(geom, bodies, pairs, touching.slot[i], hist, errors)
+        list_pair(geom, bodies, pairs, touching.slot[i], hist, work, errors)
         i += workers
+
+
+@wp.kernel
+def reserve_edge_pairs(touching: SlotList, hist: History, errors: wp.array(dtype=wp.int32), workers: int):
+    """Pairs kept by the cull: their edge-pair range in the pool (flagged and cut on overflow)."""
+    i = wp.tid()
+    while i < touching.n[0]:
+        slot = touching.slot[i]
+        r = reserve(hist, 1, hist.e_count[slot], hist.slot.shape[0] - hist.v_cap, errors)
+        hist.e_start[slot] = hist.v_cap + r[0]
+        hist.e_count[slot] = r[1]
+        i += workers
+
+
+# (count, write) kernels per value of `far` (edge_pair_kernels), both built at import
+EDGE_PAIR_KERNELS = {far: edge_pair_kernels(far) for far in (False, True)}

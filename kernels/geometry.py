@@ -34,6 +34,7 @@ class ShapeGeometry:
     face_vidx: wp.array(dtype=wp.int32)  # local vertex indices, counter-clockwise seen from outside
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
+    vert_edges: wp.array(dtype=wp.uint64)  # per vertex: bit e set for the edges e < 64 ending at it
     aabb_center: wp.array(dtype=wp.vec3d)  # body-frame box around P (for large bodies) [m]
     aabb_half: wp.array(dtype=wp.vec3d)
 

@@ -189,6 +189,84 @@ def outside_masks(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.v
     return m
 
 
+OUTSIDE_BITS = 64  # vertices per shape that get an outside bit (the rest are always candidates)
+
+
+@wp.func
+def out_of_reach(g: ShapeGeometry, sv: int, sp: int, R_pv: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> wp.uint64:
+    """Bit k set (k < OUTSIDE_BITS) when vertex k of sv is farther from sp's centre than the
+    circumradius of P_sp plus gap (contact.vertex_sub_contact's first test), in sv's frame."""
+    out = wp.uint64(0)
+    v0 = g.vert_start[sv]
+    c = -wp.quat_rotate(R_pv, t_vp)  # sp's centre in sv's frame
+    reach = g.bound[sp] - g.radius[sp] + gap
+    for k in range(wp.min(g.vert_count[sv], OUTSIDE_BITS)):
+        if wp.length(g.vert[v0 + k] - c) > reach:
+            out = out | (wp.uint64(1) << wp.uint64(k))
+    return out
+
+
+@wp.func
+def outside_bits(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> wp.uint64:
+    """Bit k set (k < OUTSIDE_BITS) when vertex k of shape sv lies more than gap outside some face
+    plane of sp (R_vp, t_vp map sv's frame into sp's), or farther than the reach of sp's bounding
+    sphere plus gap from its centre: such a vertex is farther than gap from P_sp. One register,
+    where outside_masks keeps a word per vertex (local memory on a GPU)."""
+    fp0 = g.face_start[sp]
+    v0 = g.vert_start[sv]
+    nv = wp.min(g.vert_count[sv], OUTSIDE_BITS)
+    R_pv = wp.quat_inverse(R_vp)
+    out = out_of_reach(g, sv, sp, R_pv, t_vp, gap)
+    for f in range(g.face_count[sp]):
+        n = g.face_normal[fp0 + f]
+        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
+        n_v = wp.quat_rotate(R_pv, n)
+        for k in range(nv):
+            if wp.dot(n_v, g.vert[v0 + k]) > d:
+                out = out | (wp.uint64(1) << wp.uint64(k))
+    return out
+
+
+@wp.struct
+class OutsideSets:
+    """Features of one shape that lie more than the gap outside a face plane of another (bits)."""
+
+    verts: wp.uint64  # vertices k < OUTSIDE_BITS outside some face plane
+    edges: wp.uint64  # edges e < 64 whose two ends are outside one same face plane
+
+
+@wp.func
+def outside_sets(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> OutsideSets:
+    """outside_bits of shape sv against sp (same bits), and the edges of sv lying wholly more than gap outside
+    one face plane of sp (both ends outside it): farther than gap from P_sp. Registers only."""
+    out = OutsideSets()
+    fp0 = g.face_start[sp]
+    v0 = g.vert_start[sv]
+    nv = g.vert_count[sv]
+    nb = wp.min(nv, OUTSIDE_BITS)
+    R_pv = wp.quat_inverse(R_vp)
+    out.verts = out_of_reach(g, sv, sp, R_pv, t_vp, gap)
+    for f in range(g.face_count[sp]):
+        n = g.face_normal[fp0 + f]
+        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
+        n_v = wp.quat_rotate(R_pv, n)
+        beyond = wp.uint64(0)
+        for k in range(nb):
+            if wp.dot(n_v, g.vert[v0 + k]) > d:
+                beyond = beyond | (wp.uint64(1) << wp.uint64(k))
+        if beyond != wp.uint64(0):
+            out.verts = out.verts | beyond
+            kept = wp.uint64(0)  # edges with an end inside the plane (or past the bits)
+            for k in range(nv):
+                inside = k >= OUTSIDE_BITS
+                if not inside:
+                    inside = ((beyond >> wp.uint64(k)) & wp.uint64(1)) == wp.uint64(0)
+                if inside:
+                    kept = kept | g.vert_edges[v0 + k]
+            out.edges = out.edges | ~kept
+    return out
+
+
 @wp.func
 def vertex_mask(m: vec_mask, k: int) -> wp.uint32:
     """Outside mask of vertex k (0, i.e. 'may touch', beyond MASK_VERTS)."""

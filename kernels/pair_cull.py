@@ -1,7 +1,8 @@
-"""Per-step cull of the potential-pair list (SPEC §3): a thread per listed pair drops pairs held by
-an intact bond, pairs whose bounding spheres are apart and pairs split by a face plane (separating
-axis), and queues the rest for the candidate list (contact_candidates), so that its threads all
-carry a pair that may touch (full warps on a GPU)."""
+"""Per-step cull of the potential-pair list (SPEC §3): a thread per listed pair (pairs held by an
+intact bond are not listed: broad_phase.list_slots, ContactHandover) drops pairs whose bounding
+spheres are apart and pairs split by a face plane (separating axis), and queues the rest for the
+candidate list (contact_candidates), so that its threads all carry a pair that may touch (full
+warps on a GPU)."""
 import warp as wp
 
 from .contact import Bodies, History, PairList, SlotList, pair_frames
@@ -12,15 +13,11 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, bond_intact: wp.array(dtype=wp.int32),
-              hist_out: History, touching: SlotList):
+def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, hist_out: History,
+              touching: SlotList):
     hist_out.v_count[slot] = 0
     hist_out.e_count[slot] = 0
     hist_out.stiff[slot] = F0
-    bnd = pairs.bond[slot]
-    if bnd >= 0:
-        if bond_intact[bnd] > 0:
-            return
     a = slot / pairs.max_per_body
     b = pairs.other[slot]
     sa = bodies.shape[a]
@@ -46,7 +43,6 @@ def cull_pairs(
     bodies: Bodies,
     pairs: PairList,
     listed: SlotList,
-    bond_intact: wp.array(dtype=wp.int32),
     hist_out: History,
     touching: SlotList,
     workers: int,
@@ -56,5 +52,5 @@ def cull_pairs(
     for this step (written again for the pairs it keeps)."""
     k = wp.tid()
     while k < listed.n[0]:
-        cull_pair(geom, bodies, pairs, listed.slot[k], bond_intact, hist_out, touching)
+        cull_pair(geom, bodies, pairs, listed.slot[k], hist_out, touching)
         k += workers

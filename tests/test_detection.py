@@ -497,8 +497,20 @@ def test_sub_contact_list_overflow_raises(run):
     for family in ("vertex", "edge"):
         sim, _, _ = build_simulator(pairs, run["device"], **{f"{family}_candidates_per_body": 1})
         sim.step()
-        with pytest.raises(SimulationError, match=f"{family} family.*{family}_candidates_per_body"):
+        # at one entry per body the edge-pair work list (same parameter) overflows first
+        what = "vertex family" if family == "vertex" else "edge-pair work list"
+        with pytest.raises(SimulationError, match=f"{what}.*{family}_candidates_per_body"):
             sim.check()
+    # the edge family alone: a work list that holds every item, a pool of one entry per body
+    sim, _, _ = build_simulator(pairs, run["device"], edge_candidates_per_body=1)
+    work, cap = sim.collision.edge_work, 64 * sim.model.n_bodies
+    for name in ("slot", "edge", "passed", "offset"):
+        setattr(work, name, wp.zeros(cap, dtype=getattr(work, name).dtype, device=run["device"]))
+    work.passing.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
+    sim.step()
+    assert sim.collision.errors.numpy()[kc.ERR_POOL_OVERFLOW] == 2
+    with pytest.raises(SimulationError, match="edge family.*edge_candidates_per_body"):
+        sim.check()
 
 
 def test_contact_iff_overlap(run):
