@@ -11,7 +11,7 @@ loop was the slowest part of the step): list_sub_contacts (thread per pair: vert
 candidate edges of both bodies, one work item per candidate edge of A), count_edge_pairs (thread
 per item: its passing edges of B, as bits, and its place in the pair's range), reserve_edge_pairs
 (thread per pair: the range in the pool) and write_edge_pairs (thread per item with a pass, about
-1 in 10). A pair's entries of one family stay contiguous, in no particular order
+1 in 8). A pair's entries of one family stay contiguous, in no particular order
 (contact.find_slip searches them)."""
 import warp as wp
 

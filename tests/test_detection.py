@@ -665,18 +665,19 @@ def test_crossed_edges_take_the_common_normal(device):
 
 
 def test_shapes_beyond_the_mask_and_bit_widths():
-    """Hulls of 60-90 points (more than MASK_VERTS = 32 vertices and EDGE_BITS = 64 edges), where
-    the candidate list falls back to testing the features past those widths one by one: the
-    same detection guarantees as the main pair set (contact iff overlap outside the band; exact
-    overlap and normal for separated pairs), on 400 random pairs (CPU)."""
+    """Hulls of 60-90 points (128-160 vertices: more than OUTSIDE_BITS = 64 vertices and
+    EDGE_BITS = 64 edges), where the candidate list lists the vertices past those widths always
+    and tests the edges past them one by one (the far path): the same detection guarantees as the
+    main pair set (contact iff overlap outside the band; exact overlap and normal for separated
+    pairs), on 400 random pairs (CPU)."""
     from dpdem_warp.kernels.contact_candidates import EDGE_BITS
-    from dpdem_warp.kernels.narrow_phase import MASK_VERTS
+    from dpdem_warp.kernels.narrow_phase import OUTSIDE_BITS
 
     pool = random_pool(np.random.default_rng(SEED + 1), n_shapes=4, points=(60, 91))
-    assert min(len(s.vertices) for s in pool) > MASK_VERTS and min(len(s.edges) for s in pool) > EDGE_BITS
+    assert min(len(s.vertices) for s in pool) > OUTSIDE_BITS and min(len(s.edges) for s in pool) > EDGE_BITS
     pairs = build_pairs(SEED + 2, 400, pool=pool)
-    # vertices past MASK_VERTS are always listed (~90 per pair here): the default 32 entries per
-    # body overflow (and say so), so the list gets room for them
+    # vertices past OUTSIDE_BITS are always listed (~64 entries per body here): the default 32
+    # entries per body overflow (and say so), so the list gets room for them
     sim, a, b = build_simulator(pairs, "cpu", vertex_candidates_per_body=128)
     k = kernel_pass(sim, a, b)
     assert k["listed"].all() and not k["errors"].any()
