@@ -43,8 +43,9 @@ def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, t_ba: wp.vec3d, reac
 @wp.func
 def b_edge_candidate(geom: ShapeGeometry, sb: int, eb: int, mask_b: vec_mask, t_ab: wp.vec3d,
                      reach_a: wp.float64) -> bool:
-    """Edge eb of B may come within the gap of P_A: its ends share no outside plane of A (exact)
-    and it comes within reach_a of A's centre (t_ab, B's frame)."""
+    """Edge eb of B (one past EDGE_BITS: far_edge_pairs) may come within the gap of P_A: its ends
+    share no outside plane of A (exact) and it comes within reach_a of A's centre (t_ab, B's
+    frame). Edges under EDGE_BITS get the same test from outside_sets in list_pair."""
     evb = geom.edge_v[geom.edge_start[sb] + eb]
     if (vertex_mask(mask_b, evb[0]) & vertex_mask(mask_b, evb[1])) != wp.uint32(0):
         return False
