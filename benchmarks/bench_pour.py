@@ -11,7 +11,7 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
 - step_direct: the same steps launched one by one from Python (the baseline of this run);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
   forces, integration, bookkeeping (force zeroing and the rebuild check); on CUDA also the contact
-  phase per kernel (median per launch, from CUDA events: `contact_kernels_s`);
+  phase per kernel (median over steps, from CUDA events: `contact_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
   `escaped`, the grains whose COM left the box.

@@ -80,15 +80,9 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.modules:
             mod = importlib.import_module(f"dpdem_warp.kernels.{name}")
-            # kernels built by a factory (module="unique") live in Warp modules of their own
-            own = {k.module.name: k.module for k in vars(mod).values() if isinstance(k, wp.Kernel)}
-            extra = {k.module.name: k.module for v in vars(mod).values() if isinstance(v, dict)
-                     for ks in v.values() if isinstance(ks, tuple) for k in ks if isinstance(k, wp.Kernel)}
-            for i, wmod in enumerate([*own.values(), *(m for n, m in extra.items() if n not in own)]):
-                for path in wp.compile_aot_module(wmod, arch=args.arch, module_dir=Path(tmp) / f"{name}{i}",
-                                                  use_ptx=True):
-                    for k in ptx_resources(Path(path), args.arch, ptxas):
-                        rows.append(dict(module=name, **k))
+            for path in wp.compile_aot_module(mod, arch=args.arch, module_dir=Path(tmp) / name, use_ptx=True):
+                for k in ptx_resources(Path(path), args.arch, ptxas):
+                    rows.append(dict(module=name, **k))
     print(f"\nCUDA kernel resources, sm_{args.arch}, Warp {wp.__version__} (NVRTC PTX, {ptxas})")
     print(f"{'module':12s} {'kernel':28s} {'regs':>5s} {'stack B':>8s} {'spill st':>9s} {'spill ld':>9s} {'threads/SM':>10s}")
     for r in rows:

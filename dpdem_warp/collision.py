@@ -9,7 +9,8 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import EDGE_BITS, EDGE_PAIR_KERNELS, EdgeWork, list_sub_contacts, reserve_edge_pairs
+from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, list_sub_contacts, reserve_edge_pairs,
+                                         write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
 
 
@@ -92,8 +93,6 @@ class CollisionPipeline:
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=dtype, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        # shapes of more than EDGE_BITS edges take a slower path, compiled in only if the model has one
-        self.edge_pair_kernels = EDGE_PAIR_KERNELS[int(model.geometry.edge_count.numpy().max()) > EDGE_BITS]
         self.edge_work.passing = SlotList()
         self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
         self.edge_work.passing.n = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -196,7 +195,6 @@ class CollisionPipeline:
         work.passing.n.zero_()
         items = work.slot.shape[0]
         launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, h_out, work, self.errors])
-        count_edge_pairs, write_edge_pairs = self.edge_pair_kernels
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
@@ -228,6 +226,10 @@ class CollisionPipeline:
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M
         cap = self.hist[0].slot.shape[0]
+        items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
-        # slip), the carry scratch, the two slot lists, x_ref and q_ref
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 32) + n * M * 24 + 2 * n * M * 4 + n * 56)
+        # slip), the carry scratch, the two slot lists, the edge-pair work list (per item slot,
+        # edge, passed bits, offset, passing index; per slot B's candidate bits), the bonds' slots,
+        # x_ref and q_ref
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 32) + n * M * 24 + 2 * n * M * 4
+                   + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 56)

@@ -149,6 +149,15 @@ def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carrie
             carried.stiff[s] = old.stiff[o]
 
 
+@wp.func
+def contact_slot(pairs: PairList, bond_intact: wp.array(dtype=wp.int32), s: int) -> bool:
+    """Slot s goes to the cull: its pair is held by no intact bond."""
+    bnd = pairs.bond[s]
+    if bnd < 0:
+        return True
+    return bond_intact[bnd] == 0
+
+
 @wp.kernel
 def list_slots(pairs: PairList, bond_intact: wp.array(dtype=wp.int32), handover: ContactHandover):
     """Thread per body: append its occupied slots to the compact list (handover.listed, n zeroed
@@ -156,23 +165,18 @@ def list_slots(pairs: PairList, bond_intact: wp.array(dtype=wp.int32), handover:
     to -1 before)."""
     i = wp.tid()
     n = pairs.count[i]
+    s0 = i * pairs.max_per_body
     m = int(0)
     for k in range(n):
-        s = i * pairs.max_per_body + k
-        bnd = pairs.bond[s]
-        if bnd >= 0:
-            handover.bond_slot[bnd] = s
-            if bond_intact[bnd] == 0:
-                m += 1
-        else:
+        if pairs.bond[s0 + k] >= 0:
+            handover.bond_slot[pairs.bond[s0 + k]] = s0 + k
+        if contact_slot(pairs, bond_intact, s0 + k):
             m += 1
     if m == 0:
         return
     base = wp.atomic_add(handover.listed.n, 0, m)
     m = int(0)
     for k in range(n):
-        s = i * pairs.max_per_body + k
-        bnd = pairs.bond[s]
-        if bnd < 0 or bond_intact[wp.max(bnd, 0)] == 0:
-            handover.listed.slot[base + m] = s
+        if contact_slot(pairs, bond_intact, s0 + k):
+            handover.listed.slot[base + m] = s0 + k
             m += 1

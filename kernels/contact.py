@@ -19,7 +19,8 @@ import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
-from .narrow_phase import KIND_EDGE, KIND_FACE, crossed_normal, edge_vs_edge, plane_distance, vertex_vs_polyhedron
+from .narrow_phase import (KIND_EDGE, KIND_FACE, bounding_reach, crossed_normal, edge_vs_edge, plane_distance,
+                           vertex_vs_polyhedron)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -230,7 +231,7 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     gap = rv + rp
     vb = geom.vert[geom.vert_start[sv] + kv]
     p = wp.quat_rotate(R_vp, vb) + t_vp
-    if wp.length(p) > geom.bound[sp] - rp + gap:
+    if wp.length(p) > bounding_reach(geom, sp, gap):
         return out
     h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp])
     out.delta = gap - h.sep
@@ -507,34 +508,38 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
-# register cap: 146 -> 128 (ptxas, sm_90, at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM
-# instead of 448; measured on the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got
-# slower capped: not capped)
-@wp.kernel(cuda_max_registers=128)
-def vertex_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
-                          hist_out: History, workers: int):
-    """Listed vertex sub-contacts (contact_candidates.list_sub_contacts), `workers` threads each
-    taking every workers-th entry: a fixed launch whatever the count (capturable), one thread on
-    CPU (a CPU launch copies the struct arguments per thread, ~70 ns). Only the vertex path is
-    compiled into it (the edge path needs far more registers: 246 for the edge kernel, sm_90)."""
-    j = wp.tid()
-    n = wp.min(hist_out.used[0], hist_out.v_cap)
-    while j < n:
-        p = entry_pose(bodies, pairs, hist_out, j)
-        add_entry_force(bodies, law, p, vertex_feature(geom, p, hist_out.feature[j], law.blend), hist_in, hist_out, j)
-        j += workers
+def entry_force_kernel(vertex: bool):
+    """The force kernel of one family of listed sub-contacts: vertex sub-contacts (entries below
+    v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th entry: a fixed
+    launch whatever the count (capturable), one thread on CPU (a CPU launch copies the struct
+    arguments per thread, ~70 ns). Only that family's path is compiled in (the edge path needs
+    far more registers: 246, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
+    at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on the H100,
+    1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)."""
+
+    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces",
+               cuda_max_registers=128 if vertex else None)
+    def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
+                     hist_out: History, workers: int):
+        j = wp.tid()
+        n = wp.min(hist_out.used[0], hist_out.v_cap)
+        if wp.static(not vertex):
+            j = hist_out.v_cap + wp.tid()
+            n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
+        while j < n:
+            p = entry_pose(bodies, pairs, hist_out, j)
+            if wp.static(vertex):
+                g = vertex_feature(geom, p, hist_out.feature[j], law.blend)
+            else:
+                g = edge_feature(geom, p, hist_out.feature[j], law.blend)
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, j)
+            j += workers
+
+    return entry_forces
 
 
-@wp.kernel
-def edge_contact_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
-                        hist_out: History, workers: int):
-    """Listed edge pairs (entries from v_cap on), as vertex_contact_forces."""
-    j = hist_out.v_cap + wp.tid()
-    n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
-    while j < n:
-        p = entry_pose(bodies, pairs, hist_out, j)
-        add_entry_force(bodies, law, p, edge_feature(geom, p, hist_out.feature[j], law.blend), hist_in, hist_out, j)
-        j += workers
+vertex_contact_forces = entry_force_kernel(True)
+edge_contact_forces = entry_force_kernel(False)
 
 
 @wp.func

@@ -17,8 +17,7 @@ import warp as wp
 
 from .contact import ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import (OUTSIDE_BITS, edge_vs_edge, outside_bits, outside_masks, outside_sets, vec_mask,
-                           vertex_mask)
+from .narrow_phase import OUTSIDE_BITS, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -33,24 +32,12 @@ def edge_near(p0: wp.vec3d, p1: wp.vec3d, centre: wp.vec3d, reach: wp.float64) -
 
 
 @wp.func
-def a_edge_candidate(geom: ShapeGeometry, sa: int, ea: int, t_ba: wp.vec3d, reach_b: wp.float64) -> bool:
-    """Edge ea of A comes within reach_b of B's centre (t_ba, A's frame)."""
-    eva = geom.edge_v[geom.edge_start[sa] + ea]
-    va0 = geom.vert_start[sa]
-    return edge_near(geom.vert[va0 + eva[0]], geom.vert[va0 + eva[1]], t_ba, reach_b)
-
-
-@wp.func
-def b_edge_candidate(geom: ShapeGeometry, sb: int, eb: int, mask_b: vec_mask, t_ab: wp.vec3d,
-                     reach_a: wp.float64) -> bool:
-    """Edge eb of B (one past EDGE_BITS: far_edge_pairs) may come within the gap of P_A: its ends
-    share no outside plane of A (exact) and it comes within reach_a of A's centre (t_ab, B's
-    frame). Edges under EDGE_BITS get the same test from outside_sets in list_pair."""
-    evb = geom.edge_v[geom.edge_start[sb] + eb]
-    if (vertex_mask(mask_b, evb[0]) & vertex_mask(mask_b, evb[1])) != wp.uint32(0):
-        return False
-    vb0 = geom.vert_start[sb]
-    return edge_near(geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]], t_ab, reach_a)
+def edge_in_reach(geom: ShapeGeometry, shape: int, e: int, centre: wp.vec3d, reach: wp.float64) -> bool:
+    """Edge e of the shape comes within reach of centre (the shape's frame): the other body's
+    bounding reach, the candidate test of the edges past the bits."""
+    ev = geom.edge_v[geom.edge_start[shape] + e]
+    v0 = geom.vert_start[shape]
+    return edge_near(geom.vert[v0 + ev[0]], geom.vert[v0 + ev[1]], centre, reach)
 
 
 @wp.func
@@ -113,7 +100,7 @@ def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, re
     """Edge ea of A is a candidate: its bit, or the reach test beyond EDGE_BITS."""
     if ea < EDGE_BITS:
         return has_bit(bits_a, ea)
-    return a_edge_candidate(geom, p.sa, ea, p.fr.t_ba, reach_b)
+    return edge_in_reach(geom, p.sa, ea, p.fr.t_ba, reach_b)
 
 
 @wp.func
@@ -131,26 +118,21 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, h
     ob = outside_sets(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap)
     out_b = ob.verts
     nea = geom.edge_count[sa]
-    reach_a = geom.bound[sa] - geom.radius[sa] + gap
-    reach_b = geom.bound[sb] - geom.radius[sb] + gap
+    reach_a = bounding_reach(geom, sa, gap)
+    reach_b = bounding_reach(geom, sb, gap)
     bits_b = wp.uint64(0)  # B's candidate edges: not wholly outside a plane of A, within A's reach
-    vb0 = geom.vert_start[sb]
     for eb in range(wp.min(geom.edge_count[sb], EDGE_BITS)):
-        if not has_bit(ob.edges, eb):
-            evb = geom.edge_v[geom.edge_start[sb] + eb]
-            if edge_near(geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]], p.fr.t_ab, reach_a):
-                bits_b = bits_b | (wp.uint64(1) << wp.uint64(eb))
+        if not has_bit(ob.edges, eb) and edge_in_reach(geom, sb, eb, p.fr.t_ab, reach_a):
+            bits_b = bits_b | (wp.uint64(1) << wp.uint64(eb))
     work.near_b[slot] = bits_b
     bits_a = wp.uint64(0)
     n_a = int(0)
     if bits_b != wp.uint64(0) or geom.edge_count[sb] > EDGE_BITS:  # else no edge pair: no items
         for ea in range(nea):
-            if ea < EDGE_BITS:
-                if a_edge_candidate(geom, sa, ea, p.fr.t_ba, reach_b):
-                    bits_a = bits_a | (wp.uint64(1) << wp.uint64(ea))
-                    n_a += 1
-            elif a_edge_candidate(geom, sa, ea, p.fr.t_ba, reach_b):
+            if edge_in_reach(geom, sa, ea, p.fr.t_ba, reach_b):
                 n_a += 1
+                if ea < EDGE_BITS:
+                    bits_a = bits_a | (wp.uint64(1) << wp.uint64(ea))
 
     v = reserve(hist, 0, free_count(nva, out_a) + free_count(nvb, out_b), hist.v_cap, errors)
     hist.v_start[slot] = v[0]
@@ -237,16 +219,15 @@ def edge_pair_may_touch(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
 
 @wp.func
 def far_edge_pairs(geom: ShapeGeometry, it: EdgeItem, hist: History, e: int, end: int, k0: int) -> int:
-    """Edges of B past EDGE_BITS (no candidate bits): tested one by one. Counts the pairs that
-    pass; with end > e also writes them from entry e on (up to end)."""
+    """Edges of B past EDGE_BITS (no candidate bits): the reach test, then edge_pair_may_touch,
+    one by one. Counts the pairs that pass; with end > e also writes them from entry e on (up to
+    end)."""
     sa = it.p.sa
     sb = it.p.sb
-    gap = geom.radius[sa] + geom.radius[sb]
-    mask_b = outside_masks(geom, sb, sa, it.p.fr.R_ba, it.p.fr.t_ba, gap)
-    reach_a = geom.bound[sa] - geom.radius[sa] + gap
+    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[sb])
     n = int(0)
     for eb in range(EDGE_BITS, geom.edge_count[sb]):
-        if b_edge_candidate(geom, sb, eb, mask_b, it.p.fr.t_ab, reach_a) and edge_pair_may_touch(geom, it, eb):
+        if edge_in_reach(geom, sb, eb, it.p.fr.t_ab, reach_a) and edge_pair_may_touch(geom, it, eb):
             if e + n < end:
                 write_entry(hist, e + n, it.slot, k0 + eb)
             n += 1
@@ -290,52 +271,43 @@ def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: in
     return out
 
 
-def edge_pair_kernels(far: bool):
-    """The count and write kernels of the edge-pair work list. far: include the path for shapes of
-    more than EDGE_BITS edges (compiled only for models that have one: it doubles the registers)."""
+@wp.kernel
+def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
+                     workers: int):
+    """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes as
+    bits, and take the item's place in its pair's range (hist.e_count, zeroed by the cull)."""
+    i = wp.tid()
+    while i < wp.min(work.n[0], work.slot.shape[0]):
+        it = edge_item(geom, bodies, pairs, work, i)
+        neb = geom.edge_count[it.p.sb]
+        passed = bit_pairs(geom, it, work.near_b[it.slot], neb)
+        n = bit_count(passed)
+        if neb > EDGE_BITS:
+            n += far_edge_pairs(geom, it, hist, 0, 0, 0)
+        work.passed[i] = passed
+        if n > 0:
+            work.offset[i] = wp.atomic_add(hist.e_count, it.slot, n)
+            work.passing.slot[wp.atomic_add(work.passing.n, 0, 1)] = i
+        i += workers
 
-    suffix = "_far" if far else ""
 
-    @wp.kernel(name=f"count_edge_pairs{suffix}", module="unique", enable_backward=False)
-    def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
-                         workers: int):
-        """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes
-        as bits, and take the item's place in its pair's range (hist.e_count, zeroed by the cull)."""
-        i = wp.tid()
-        while i < wp.min(work.n[0], work.slot.shape[0]):
-            it = edge_item(geom, bodies, pairs, work, i)
-            neb = geom.edge_count[it.p.sb]
-            passed = bit_pairs(geom, it, work.near_b[it.slot], neb)
-            n = bit_count(passed)
-            if wp.static(far):
-                if neb > EDGE_BITS:
-                    n += far_edge_pairs(geom, it, hist, 0, 0, 0)
-            work.passed[i] = passed
-            if n > 0:
-                work.offset[i] = wp.atomic_add(hist.e_count, it.slot, n)
-                work.passing.slot[wp.atomic_add(work.passing.n, 0, 1)] = i
-            i += workers
-
-    @wp.kernel(name=f"write_edge_pairs{suffix}", module="unique", enable_backward=False)
-    def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
-                         workers: int):
-        """Items of the edge-pair work list with a passed pair: write those into the pair's range."""
-        j = wp.tid()
-        while j < work.passing.n[0]:
-            i = work.passing.slot[j]
-            slot = work.slot[i]
-            sa = bodies.shape[slot / pairs.max_per_body]
-            sb = bodies.shape[pairs.other[slot]]
-            neb = geom.edge_count[sb]
-            end = hist.e_start[slot] + hist.e_count[slot]
-            k0 = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * neb
-            e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0, neb)
-            if wp.static(far):
-                if neb > EDGE_BITS:
-                    far_edge_pairs(geom, edge_item(geom, bodies, pairs, work, i), hist, e, end, k0)
-            j += workers
-
-    return count_edge_pairs, write_edge_pairs
+@wp.kernel
+def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
+                     workers: int):
+    """Items of the edge-pair work list with a passed pair: write those into the pair's range."""
+    j = wp.tid()
+    while j < work.passing.n[0]:
+        i = work.passing.slot[j]
+        slot = work.slot[i]
+        sa = bodies.shape[slot / pairs.max_per_body]
+        sb = bodies.shape[pairs.other[slot]]
+        neb = geom.edge_count[sb]
+        end = hist.e_start[slot] + hist.e_count[slot]
+        k0 = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * neb
+        e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0, neb)
+        if neb > EDGE_BITS:
+            far_edge_pairs(geom, edge_item(geom, bodies, pairs, work, i), hist, e, end, k0)
+        j += workers
 
 
 @wp.kernel
@@ -362,6 +334,3 @@ def reserve_edge_pairs(touching: SlotList, hist: History, errors: wp.array(dtype
         hist.e_count[slot] = r[1]
         i += workers
 
-
-# (count, write) kernels per value of `far` (edge_pair_kernels), both built at import
-EDGE_PAIR_KERNELS = {far: edge_pair_kernels(far) for far in (False, True)}

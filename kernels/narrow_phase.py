@@ -162,34 +162,14 @@ def separated(g: ShapeGeometry, sa: int, sb: int, R_ab: wp.quatd, t_ab: wp.vec3d
     return False
 
 
-MASK_VERTS = 32  # vertices per shape that get an outside mask (the rest are always candidates)
-MASK_FACES = 32  # faces per shape tested for the outside masks (bits of a uint32)
-vec_mask = wp.types.vector(length=MASK_VERTS, dtype=wp.uint32)
+OUTSIDE_BITS = 64  # vertices per shape that get an outside bit (the rest are always candidates)
 
 
 @wp.func
-def outside_masks(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> vec_mask:
-    """Per vertex k of shape sv (k < MASK_VERTS; R_vp, t_vp map sv's frame into sp's): bit f set
-    when the vertex lies more than gap outside face plane f of sp (f < MASK_FACES). A vertex with a
-    bit set is farther than gap from P_sp, and a segment whose two ends share a bit lies wholly
-    outside that plane: exact rejections for vertex and edge sub-contacts."""
-    m = vec_mask()
-    fp0 = g.face_start[sp]
-    v0 = g.vert_start[sv]
-    nv = wp.min(g.vert_count[sv], MASK_VERTS)
-    R_pv = wp.quat_inverse(R_vp)
-    for f in range(wp.min(g.face_count[sp], MASK_FACES)):
-        n = g.face_normal[fp0 + f]
-        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
-        n_v = wp.quat_rotate(R_pv, n)
-        bit = wp.uint32(1) << wp.uint32(f)
-        for k in range(nv):
-            if wp.dot(n_v, g.vert[v0 + k]) > d:
-                m[k] = m[k] | bit
-    return m
-
-
-OUTSIDE_BITS = 64  # vertices per shape that get an outside bit (the rest are always candidates)
+def bounding_reach(g: ShapeGeometry, shape: int, gap: wp.float64) -> wp.float64:
+    """Circumradius of the shape's base polyhedron about its centre plus gap: nothing farther from
+    the centre comes within gap of P [m]."""
+    return g.bound[shape] - g.radius[shape] + gap
 
 
 @wp.func
@@ -199,9 +179,26 @@ def out_of_reach(g: ShapeGeometry, sv: int, sp: int, R_pv: wp.quatd, t_vp: wp.ve
     out = wp.uint64(0)
     v0 = g.vert_start[sv]
     c = -wp.quat_rotate(R_pv, t_vp)  # sp's centre in sv's frame
-    reach = g.bound[sp] - g.radius[sp] + gap
+    reach = bounding_reach(g, sp, gap)
     for k in range(wp.min(g.vert_count[sv], OUTSIDE_BITS)):
         if wp.length(g.vert[v0 + k] - c) > reach:
+            out = out | (wp.uint64(1) << wp.uint64(k))
+    return out
+
+
+@wp.func
+def beyond_face_plane(g: ShapeGeometry, sv: int, sp: int, f: int, R_pv: wp.quatd, t_vp: wp.vec3d,
+                      gap: wp.float64) -> wp.uint64:
+    """Bit k set (k < OUTSIDE_BITS) when vertex k of sv lies more than gap outside face plane f of
+    sp (R_pv turns sp's frame into sv's, t_vp is sv's origin in sp's frame)."""
+    fp = g.face_start[sp] + f
+    n = g.face_normal[fp]
+    d = g.face_offset[fp] + gap - wp.dot(n, t_vp)
+    n_v = wp.quat_rotate(R_pv, n)
+    v0 = g.vert_start[sv]
+    out = wp.uint64(0)
+    for k in range(wp.min(g.vert_count[sv], OUTSIDE_BITS)):
+        if wp.dot(n_v, g.vert[v0 + k]) > d:
             out = out | (wp.uint64(1) << wp.uint64(k))
     return out
 
@@ -210,20 +207,11 @@ def out_of_reach(g: ShapeGeometry, sv: int, sp: int, R_pv: wp.quatd, t_vp: wp.ve
 def outside_bits(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> wp.uint64:
     """Bit k set (k < OUTSIDE_BITS) when vertex k of shape sv lies more than gap outside some face
     plane of sp (R_vp, t_vp map sv's frame into sp's), or farther than the reach of sp's bounding
-    sphere plus gap from its centre: such a vertex is farther than gap from P_sp. One register,
-    where outside_masks keeps a word per vertex (local memory on a GPU)."""
-    fp0 = g.face_start[sp]
-    v0 = g.vert_start[sv]
-    nv = wp.min(g.vert_count[sv], OUTSIDE_BITS)
+    sphere plus gap from its centre: such a vertex is farther than gap from P_sp. One register."""
     R_pv = wp.quat_inverse(R_vp)
     out = out_of_reach(g, sv, sp, R_pv, t_vp, gap)
     for f in range(g.face_count[sp]):
-        n = g.face_normal[fp0 + f]
-        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
-        n_v = wp.quat_rotate(R_pv, n)
-        for k in range(nv):
-            if wp.dot(n_v, g.vert[v0 + k]) > d:
-                out = out | (wp.uint64(1) << wp.uint64(k))
+        out = out | beyond_face_plane(g, sv, sp, f, R_pv, t_vp, gap)
     return out
 
 
@@ -231,33 +219,24 @@ def outside_bits(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.ve
 class OutsideSets:
     """Features of one shape that lie more than the gap outside a face plane of another (bits)."""
 
-    verts: wp.uint64  # vertices k < OUTSIDE_BITS outside some face plane
+    verts: wp.uint64  # vertices k < OUTSIDE_BITS: as outside_bits
     edges: wp.uint64  # edges e < 64 whose two ends are outside one same face plane
 
 
 @wp.func
 def outside_sets(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> OutsideSets:
-    """outside_bits of shape sv against sp (same bits), and the edges of sv lying wholly more than gap outside
+    """outside_bits of shape sv against sp, and the edges of sv lying wholly more than gap outside
     one face plane of sp (both ends outside it): farther than gap from P_sp. Registers only."""
     out = OutsideSets()
-    fp0 = g.face_start[sp]
     v0 = g.vert_start[sv]
-    nv = g.vert_count[sv]
-    nb = wp.min(nv, OUTSIDE_BITS)
     R_pv = wp.quat_inverse(R_vp)
     out.verts = out_of_reach(g, sv, sp, R_pv, t_vp, gap)
     for f in range(g.face_count[sp]):
-        n = g.face_normal[fp0 + f]
-        d = g.face_offset[fp0 + f] + gap - wp.dot(n, t_vp)
-        n_v = wp.quat_rotate(R_pv, n)
-        beyond = wp.uint64(0)
-        for k in range(nb):
-            if wp.dot(n_v, g.vert[v0 + k]) > d:
-                beyond = beyond | (wp.uint64(1) << wp.uint64(k))
+        beyond = beyond_face_plane(g, sv, sp, f, R_pv, t_vp, gap)
         if beyond != wp.uint64(0):
             out.verts = out.verts | beyond
             kept = wp.uint64(0)  # edges with an end inside the plane (or past the bits)
-            for k in range(nv):
+            for k in range(g.vert_count[sv]):
                 inside = k >= OUTSIDE_BITS
                 if not inside:
                     inside = ((beyond >> wp.uint64(k)) & wp.uint64(1)) == wp.uint64(0)
@@ -265,14 +244,6 @@ def outside_sets(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.ve
                     kept = kept | g.vert_edges[v0 + k]
             out.edges = out.edges | ~kept
     return out
-
-
-@wp.func
-def vertex_mask(m: vec_mask, k: int) -> wp.uint32:
-    """Outside mask of vertex k (0, i.e. 'may touch', beyond MASK_VERTS)."""
-    if k >= MASK_VERTS:
-        return wp.uint32(0)
-    return m[k]
 
 
 @wp.struct

@@ -664,12 +664,12 @@ def test_crossed_edges_take_the_common_normal(device):
     assert f[1, 2] > 0.0 and np.abs(f[1, :2]).max() < 1e-9 * f[1, 2]
 
 
-def test_shapes_beyond_the_mask_and_bit_widths():
+def test_shapes_beyond_the_bit_widths():
     """Hulls of 60-90 points (128-160 vertices: more than OUTSIDE_BITS = 64 vertices and
     EDGE_BITS = 64 edges), where the candidate list lists the vertices past those widths always
-    and tests the edges past them one by one (the far path): the same detection guarantees as the
-    main pair set (contact iff overlap outside the band; exact overlap and normal for separated
-    pairs), on 400 random pairs (CPU)."""
+    and tests the edges past them one by one by their reach (the far path): the same detection
+    guarantees as the main pair set (contact iff overlap outside the band; exact overlap and
+    normal for separated pairs), on 400 random pairs (CPU)."""
     from dpdem_warp.kernels.contact_candidates import EDGE_BITS
     from dpdem_warp.kernels.narrow_phase import OUTSIDE_BITS
 
