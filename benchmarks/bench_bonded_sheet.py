@@ -104,6 +104,8 @@ def bench_one(n: int, args, order: str) -> dict:
     # warm-up (compile, first graph capture)
     sim.run(args.block, callback=phase.drain, every=args.block)
     blocks = max(1, int(math.ceil(args.steps / args.block)))
+    c = sim.collision
+    lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
     wp.synchronize_device(dev)
     t0 = time.perf_counter()
     for _ in range(blocks):
@@ -115,6 +117,8 @@ def bench_one(n: int, args, order: str) -> dict:
                pre_broken_bonds=int(phase.n_bonds - (phase.arrays.intact.numpy()[: phase.n_bonds] > 0).sum()),
                dt=sim.dt, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
                build_s=s["build_s"], broken_during_run=phase.broken_counts())
+    if hasattr(c, "lists_made"):  # sub-contact lists made per timed step
+        out["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / (blocks * args.block)
     if args.split:
         reps = max(1, blocks)
         k = args.block
@@ -130,8 +134,15 @@ def bench_one(n: int, args, order: str) -> dict:
         split["zero_forces"] = run_phase(lambda: (state.f.zero_(), state.t.zero_()))
         split["broad_phase_check"] = run_phase(lambda: sim.collision.update_pairs(state, bodies, conditional_rebuild=False))
         split["contact"] = run_phase(lambda: sim.collision.contact(bodies, sim.law))
+        c = sim.collision
+        if hasattr(c, "list_contacts"):  # making the sub-contact list, per listing (the loop: see bench_pour)
+            split["list"] = run_phase(lambda: c.list_contacts(bodies))
+            c.relist_flag.fill_(1)
         if wp.get_device(dev).is_cuda:  # the contact phase per kernel, from CUDA events [s per step]
-            out["contact_kernels_s"] = kernel_times(lambda: sim.collision.contact(bodies, sim.law), k)
+            out["contact_kernels_s"] = kernel_times(lambda: c.contact(bodies, sim.law), k)
+            if hasattr(c, "list_contacts"):
+                out["list_kernels_s"] = kernel_times(lambda: c.list_contacts(bodies), k)
+                c.relist_flag.fill_(1)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
         def integrate():
@@ -193,7 +204,8 @@ def main(argv=None):
     print()
     hdr = f"{'order':7s} {'elements':>9s} {'step [ms]':>10s} {'el-steps/s':>11s} {'pt-steps/s':>11s} " \
           f"{'bonds-only el/s':>15s} " + " ".join(f"{k:>10s}" for k in
-                                                  ("zero", "pairchk", "contact", "bonds", "integr", "rebuild*"))
+                                                  ("zero", "pairchk", "contact", "list*", "bonds", "integr",
+                                                   "rebuild*")) + f" {'lists/step':>10s}"
     print(hdr)
     for r in results:
         sp = r.get("split_s", {})
@@ -201,17 +213,19 @@ def main(argv=None):
                 f"{r['bond_point_steps_per_s']:11.3e} "
                 f"{r.get('bond_phase_alone', {}).get('element_steps_per_s', float('nan')):15.3e} ")
         line += " ".join(f"{sp.get(k, float('nan')) * 1e3:10.4f}" for k in
-                         ("zero_forces", "broad_phase_check", "contact", "bonds", "integrate", "rebuild_pairs"))
-        print(line)
-    print("phase columns: ms per step (rebuild*: one pair-list rebuild, done every 20 steps or on a skin trigger)")
+                         ("zero_forces", "broad_phase_check", "contact", "list", "bonds", "integrate", "rebuild_pairs"))
+        print(line + f" {r.get('lists_per_step', 1.0):10.3f}")
+    print("phase columns: ms per step (list*: one sub-contact listing, done at each rebuild or when a body moved half "
+          "the list margin; rebuild*: one pair-list rebuild, done every 20 steps or on a skin trigger)")
     for n in args.sizes:
         rs = {r["order"]: r for r in results if r["elements"] and abs(r["elements"] - n) < 0.05 * n}
         if "random" in rs and "morton" in rs:
             print(f"N≈{int(n)}: Morton order is {rs['random']['step_s'] / rs['morton']['step_s']:.2f}× faster "
                   f"than random order (full step)")
     for r in results:
-        for name, t in r.get("contact_kernels_s", {}).items():
-            print(f"{r['order']:7s} {r['elements']:>9d} contact kernel {name}: {1e3 * t:.4f} ms")
+        for key in ("contact_kernels_s", "list_kernels_s"):
+            for name, t in r.get(key, {}).items():
+                print(f"{r['order']:7s} {r['elements']:>9d} {key[:-10]} kernel {name}: {1e3 * t:.4f} ms")
     print(f"wrote {args.json}")
     return out
 

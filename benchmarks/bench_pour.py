@@ -9,9 +9,12 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
 - step_graph: a block of steps captured in one CUDA graph (on CPU: direct launches), list
   rebuilds included as they fall due (device-side decision);
 - step_direct: the same steps launched one by one from Python (the baseline of this run);
+- lists_per_step: sub-contact lists made per step while timing (at pair-list rebuilds and when a
+  body used up half the list margin);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
-  forces, integration, bookkeeping (force zeroing and the rebuild check); on CUDA also the contact
-  phase per kernel (median over steps, from CUDA events: `contact_kernels_s`);
+  forces of a step that keeps its sub-contact list, making that list (`phase_list_s`),
+  integration, bookkeeping (force zeroing and the rebuild check); on CUDA also both per kernel
+  (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
   `escaped`, the grains whose COM left the box.
@@ -90,7 +93,10 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     c = sim.collision
     res = dict(bodies=model.n_bodies, setup_s=setup, dt=sim.dt, block_steps=sim.block_steps, grid_dims=c.grid_dims,
                max_pairs_per_body=c.M)
+    lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
     res["step_graph_s"] = timed(sim._run_block, repeats, device) / sim.block_steps
+    if hasattr(c, "lists_made"):  # sub-contact lists made per step while timing (rebuilds and motion)
+        res["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / (repeats * sim.block_steps)
     use_graph = sim.use_graph
     sim.use_graph = False
     res["step_direct_s"] = timed(sim._run_block, max(1, repeats // 2), device) / sim.block_steps
@@ -101,8 +107,14 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
+    if hasattr(c, "list_contacts"):  # making the sub-contact list (cull + candidates), per listing
+        res["phase_list_s"] = timed(lambda: [c.list_contacts(sim.bodies) for _ in range(reps)], repeats, device) / reps
+        c.relist_flag.fill_(1)  # the loop left the two sides of the buffer with different lists: list again
     if wp.get_device(device).is_cuda:  # per kernel of the contact phase, from CUDA events [s per step]
         res["contact_kernels_s"] = kernel_times(lambda: c.contact(sim.bodies, sim.law), reps)
+        if hasattr(c, "list_contacts"):
+            res["list_kernels_s"] = kernel_times(lambda: c.list_contacts(sim.bodies), reps)
+            c.relist_flag.fill_(1)
 
     def integrate():
         for _ in range(reps):
@@ -157,13 +169,16 @@ def main() -> None:
             json.dump(dict(info=info, results=rows), f, indent=1)
     print(f"\npour benchmark on {dev.name} ({args.device}), Warp {wp.__version__}, float64, medians of {args.repeats}")
     print(f"{'bodies':>9} {'body-steps/s':>13} {'steps/s':>9} {'graph/direct':>12} {'rebuild':>9} {'contact':>9} "
-          f"{'integrate':>9} {'other':>9} {'touch/body':>10}  (phase times per call, ms)")
+          f"{'list':>9} {'lists/step':>10} {'integrate':>9} {'other':>9} {'touch/body':>10}  (phase times per call, ms)")
     for r in rows:
         print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['graph_speedup_vs_direct']:>12.2f} "
-              f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} {1e3 * r['phase_integrate_s']:>9.3f} "
-              f"{1e3 * r['phase_bookkeeping_s']:>9.3f} {r['touching_pairs_per_body']:>10.2f}")
-        for name, t in r.get("contact_kernels_s", {}).items():
-            print(f"{'':>9} contact kernel {name}: {1e3 * t:.3f} ms")
+              f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} "
+              f"{1e3 * r.get('phase_list_s', 0.0):>9.3f} {r.get('lists_per_step', 1.0):>10.3f} "
+              f"{1e3 * r['phase_integrate_s']:>9.3f} {1e3 * r['phase_bookkeeping_s']:>9.3f} "
+              f"{r['touching_pairs_per_body']:>10.2f}")
+        for key in ("contact_kernels_s", "list_kernels_s"):
+            for name, t in r.get(key, {}).items():
+                print(f"{'':>9} {key[:-10]} kernel {name}: {1e3 * t:.3f} ms")
 
 
 if __name__ == "__main__":

@@ -1,6 +1,7 @@
-"""Contact phase on the host side: broad-phase buffers, the tangential-history double buffer and
-the launches of one contact step. No allocation and no host read happen per step, so the step
-can be captured in a CUDA graph; overflow and errors are flags checked by the Simulator."""
+"""Contact phase on the host side: broad-phase buffers, the sub-contact list with its margin, the
+tangential-history double buffer and the launches of one contact step. No allocation and no host
+read happen per step, so the step can be captured in a CUDA graph (the listing sits in a
+conditional node); overflow and errors are flags checked by the Simulator."""
 from __future__ import annotations
 
 import numpy as np
@@ -9,8 +10,8 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, list_sub_contacts, reserve_edge_pairs,
-                                         write_edge_pairs)
+from .kernels.contact_candidates import (EdgeWork, clear_pair_sums, count_edge_pairs, keep_vertex_list,
+                                         list_sub_contacts, reserve_edge_pairs, write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
 
 
@@ -23,15 +24,24 @@ class CollisionPipeline:
     per-step sub-contact list (it holds the tangential history too; pool = N × each, per family);
     the edge one also sizes the edge-pair work list (contact_candidates.EdgeWork).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
+    list_margin [m]: the sub-contact list (the pairs kept by the cull, their vertex sub-contacts
+    and candidate edges) is made with every exclusion test widened by it and kept until a point
+    of some body may have moved half of it (COM displacement + bounding radius × rotation angle),
+    the pair list is rebuilt or a bond hands its pair over; each step then only tests edge pairs
+    (exactly) and evaluates forces. Default: a tenth of the smallest dilation radius.
     """
 
     def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32,
-                 large_factor: float = 4.0):
+                 large_factor: float = 4.0, list_margin: float | None = None):
         self.model = model
         dev = model.device
         n = model.n_bodies
         self.skin = float(skin)
+        radii = model.geometry.radius.numpy()
+        self.list_margin = float(list_margin if list_margin is not None else 0.1 * radii.min())
+        if not (self.list_margin >= 0.0 and np.isfinite(self.list_margin)):
+            raise ValueError(f"list_margin = {list_margin!r}: must be a finite length >= 0 [m]")
         self.interval = int(rebuild_interval)
         self.M = int(max_pairs_per_body)
         bounds = model.bounds
@@ -102,8 +112,17 @@ class CollisionPipeline:
         d = wp.get_device(dev)
         self.workers = 8 * d.sm_count * 256 if d.is_cuda else 1
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
-        self.x_ref = wp.zeros_like(state.x)
-        self.q_ref = wp.zeros_like(state.q)
+        self.motion = bp.Motion()
+        self.motion.x_pairs = wp.zeros_like(state.x)
+        self.motion.q_pairs = wp.zeros_like(state.q)
+        self.motion.large_bound = self.large_bound
+        self.motion.half_skin = 0.5 * self.skin
+        self.motion.x_list = wp.zeros_like(state.x)
+        self.motion.q_list = wp.zeros_like(state.q)
+        self.motion.bound = wp.array(bounds, dtype=wp.float64, device=dev)
+        self.motion.half_margin = 0.5 * self.list_margin
+        self.relist_flag = wp.ones(1, dtype=wp.int32, device=dev)  # make the sub-contact list this step
+        self.lists_made = wp.zeros(1, dtype=wp.int32, device=dev)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
         self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
@@ -118,6 +137,7 @@ class CollisionPipeline:
         self.handover = bp.ContactHandover()  # the bond kernel lists the pair of a bond that fully failed
         self.handover.bond_slot = wp.full(self.bond_intact.shape[0], -1, dtype=wp.int32, device=dev)
         self.handover.listed = self.listed
+        self.handover.relist = self.relist_flag
         self.n_rebuilds = 0
 
     def _empty_adjacency(self, n):
@@ -154,8 +174,9 @@ class CollisionPipeline:
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
         self.relist()
-        wp.copy(self.x_ref, state.x)
-        wp.copy(self.q_ref, state.q)
+        self.relist_flag.fill_(1)  # the slots changed: the sub-contact list is made again
+        wp.copy(self.motion.x_pairs, state.x)
+        wp.copy(self.motion.q_pairs, state.q)
         self.steps_since.zero_()
 
     def relist(self) -> None:
@@ -168,33 +189,53 @@ class CollisionPipeline:
 
     def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
         """Flag a rebuild (device-side) when the interval elapsed or a body moved more than skin/2,
-        and rebuild right away when conditional_rebuild (else the caller rebuilds on the flag)."""
+        and rebuild right away when conditional_rebuild (else the caller rebuilds on the flag);
+        flag a new sub-contact list when a body may have moved half the list margin."""
         dev = self.model.device
         wp.launch(bp.rebuild_due, 1, [self.steps_since, self.interval, self.cond], device=dev)
-        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, self.x_ref, state.q, self.q_ref, self.large_bound,
-                                                          0.5 * self.skin, self.cond], device=dev)
+        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.cond, self.relist_flag],
+                  device=dev)
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
-    def contact(self, bodies, law) -> None:
-        """Add this step's contact forces to the bodies; swaps the history buffers."""
-        dev = self.model.device
+    def _launch(self, kernel, capacity, args):
+        """A looping kernel: min(capacity, workers) threads, each taking every workers-th item."""
+        w = min(capacity, self.workers)
+        wp.launch(kernel, w, [*args, w], device=self.model.device)
+
+    def list_contacts(self, bodies) -> None:
+        """Make the sub-contact list (launches only): the cull and the candidate listing, with the
+        margin, into this step's side of the double buffer; the reference poses of the motion check."""
         geom = self.model.geometry
-        h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
+        h_out = self.hist[1 - self.parity]
         h_out.used.zero_()
         self.touching.n.zero_()
+        self.edge_work.n.zero_()
         pairs = self.model.n_bodies * self.M
+        self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, self.list_margin, h_out, self.touching])
+        self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, self.list_margin, h_out,
+                                               self.edge_work, self.errors])
+        wp.copy(self.motion.x_list, bodies.x)
+        wp.copy(self.motion.q_list, bodies.q)
 
-        def launch(kernel, capacity, args):
-            w = min(capacity, self.workers)
-            wp.launch(kernel, w, [*args, w], device=dev)
+    def _keep_list(self) -> None:
+        """After the step that made the list: its vertex family into the other side, flag down."""
+        self._launch(keep_vertex_list, max(self.hist[0].v_cap, self.model.n_bodies * self.M),
+                     [self.listed, self.hist[1 - self.parity], self.hist[self.parity], self.lists_made])
+        self.relist_flag.zero_()
 
-        launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, h_out, self.touching])
+    def contact(self, bodies, law) -> None:
+        """Add this step's contact forces to the bodies; swaps the history buffers. The
+        sub-contact list is made first when flagged; every step tests the listed edge pairs and
+        evaluates the listed sub-contacts."""
+        geom = self.model.geometry
+        h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
+        pairs = self.model.n_bodies * self.M
+        wp.capture_if(self.relist_flag, on_true=lambda: self.list_contacts(bodies))
         work = self.edge_work
-        work.n.zero_()
-        work.passing.n.zero_()
         items = work.slot.shape[0]
-        launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, h_out, work, self.errors])
+        launch = self._launch
+        launch(clear_pair_sums, pairs, [self.touching, h_out, work])
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
@@ -204,6 +245,7 @@ class CollisionPipeline:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
+        wp.capture_if(self.relist_flag, on_true=self._keep_list)
         self.parity = 1 - self.parity
 
     @property
@@ -230,6 +272,6 @@ class CollisionPipeline:
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
         # slip), the carry scratch, the two slot lists, the edge-pair work list (per item slot,
         # edge, passed bits, offset, passing index; per slot B's candidate bits), the bonds' slots,
-        # x_ref and q_ref
+        # the reference poses and bounds of the motion check
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 32) + n * M * 24 + 2 * n * M * 4
-                   + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 56)
+                   + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

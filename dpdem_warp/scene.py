@@ -188,7 +188,8 @@ def build_scene(cfg: SceneConfig, device: str = "cpu"):
     con = cfg["contact"]
     kwargs = dict(dt=sim["dt"], dt_factor=sim["dt_factor"], reference_speed=sim["reference_speed"],
                   calibration_speed=sim["calibration_speed"], skin=con["skin"],
-                  rebuild_interval=con["rebuild_interval"], max_pairs_per_body=con["max_pairs_per_body"],
+                  rebuild_interval=con["rebuild_interval"], list_margin=con["list_margin"],
+                  max_pairs_per_body=con["max_pairs_per_body"],
                   vertex_candidates_per_body=con["vertex_candidates_per_body"],
                   edge_candidates_per_body=con["edge_candidates_per_body"])
     return model, state, kwargs

@@ -44,6 +44,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
     "contact": {
         "skin": Key((int, float), None, "m", ">= 0", "pair-list margin (default 0.2 × largest element radius)", nonneg),
         "rebuild_interval": Key(int, 20, "steps", ">= 1", "steps between pair-list rebuilds", lambda v: v >= 1),
+        "list_margin": Key((int, float), None, "m", ">= 0", "sub-contact list margin: the list is kept until a "
+                           "point moved half of it (default 0.1 × smallest dilation radius)", nonneg),
         "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
         "vertex_candidates_per_body": Key(int, 32, "", ">= 1", "vertex sub-contact list entries per body (they "
                                           "hold the tangential history)", lambda v: v >= 1),

@@ -24,7 +24,8 @@ class Simulator:
     dt: time step [s] (None: dt_factor × the stable limit); reference_speed: the largest impact
     speed the scene expects [m/s] (sets the contact stiffness used for the stable step);
     calibration_speed: speed at which the requested restitution is exact [m/s] (default the
-    reference speed); skin [m] (default 0.2 × the largest small-body bounding radius).
+    reference speed); skin [m] (default 0.2 × the largest small-body bounding radius);
+    list_margin [m]: margin of the sub-contact list (collision.CollisionPipeline).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
     """
@@ -33,7 +34,7 @@ class Simulator:
                  reference_speed: float | None = None, calibration_speed: float | None = None,
                  skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
-                 phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
+                 list_margin: float | None = None, phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
         self.model, self.state = model, state
         self.device = model.device
         self.phases = list(phases or [])
@@ -51,7 +52,8 @@ class Simulator:
         small = model.bounds[model.bounds <= 4.0 * np.median(model.bounds)]
         self.skin = float(skin if skin is not None else 0.2 * small.max())
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
-                                           vertex_candidates_per_body, edge_candidates_per_body)
+                                           vertex_candidates_per_body, edge_candidates_per_body,
+                                           list_margin=list_margin)
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
@@ -145,7 +147,13 @@ class Simulator:
         for side, h in enumerate(c.hist):
             for name in ("v_start", "v_count", "e_start", "e_count", "stiff", "slot", "feature", "slip", "used"):
                 out[f"contact/history{side}/{name}"] = getattr(h, name)
-        out["contact/x_ref"], out["contact/q_ref"] = c.x_ref, c.q_ref
+        for name in ("x_pairs", "q_pairs", "x_list", "q_list"):
+            out[f"contact/motion/{name}"] = getattr(c.motion, name)
+        # the sub-contact list in force (made at an earlier step, kept until the motion check flags)
+        out["contact/relist_flag"] = c.relist_flag
+        out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
+        for name in ("slot", "edge", "near_b", "n"):
+            out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
         out["contact/steps_since"] = c.steps_since
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):

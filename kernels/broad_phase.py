@@ -27,10 +27,12 @@ class BondAdjacency:
 class ContactHandover:
     """How a fully failed bond hands its pair to contact: per bond its slot in the pair list (-1:
     none), and the slots the cull visits, to which the bond kernel appends that slot (pairs held
-    by an intact bond are left out of them at the rebuild)."""
+    by an intact bond are left out of them at the rebuild), raising `relist` so that the next
+    step makes the sub-contact list again."""
 
     bond_slot: wp.array(dtype=wp.int32)
     listed: SlotList
+    relist: wp.array(dtype=wp.int32)  # [1]
 
 
 @wp.kernel
@@ -42,21 +44,45 @@ def rebuild_due(steps_since: wp.array(dtype=wp.int32), interval: int, cond: wp.a
         cond[0] = 1
 
 
+@wp.struct
+class Motion:
+    """Reference poses of the two lists and what each may absorb: the pair list (rebuilt when a
+    body's COM moved half the skin; large bodies add bound × rotation angle) and the sub-contact
+    list (made again when any point of a body may have moved half the list margin)."""
+
+    x_pairs: wp.array(dtype=wp.vec3d)  # COM at the pair-list rebuild [m]
+    q_pairs: wp.array(dtype=wp.quatd)
+    large_bound: wp.array(dtype=wp.float64)  # bounding radius of large bodies, 0 for the others [m]
+    half_skin: wp.float64  # [m]
+    x_list: wp.array(dtype=wp.vec3d)  # COM when the sub-contact list was made [m]
+    q_list: wp.array(dtype=wp.quatd)
+    bound: wp.array(dtype=wp.float64)  # bounding radius of every body about its COM [m]
+    half_margin: wp.float64  # [m]
+
+
+@wp.func
+def rotation_angle(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
+    """Angle of the rotation from q_ref to q [rad]."""
+    dq = q * wp.quat_inverse(q_ref)
+    return wp.float64(2.0) * wp.acos(wp.min(wp.abs(dq[3]), wp.float64(1.0)))
+
+
 @wp.kernel
-def moved_too_far(x: wp.array(dtype=wp.vec3d), x_ref: wp.array(dtype=wp.vec3d),
-                  q: wp.array(dtype=wp.quatd), q_ref: wp.array(dtype=wp.quatd),
-                  large_bound: wp.array(dtype=wp.float64), half_skin: wp.float64,
-                  cond: wp.array(dtype=wp.int32)):
-    """Ask for a rebuild if body i moved more than half the skin since the last one. Small bodies
-    are tested by bounding sphere (rotation-free); large ones (large_bound > 0) add bound × angle."""
+def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion,
+                  rebuild: wp.array(dtype=wp.int32), relist: wp.array(dtype=wp.int32)):
+    """Thread per body: ask for a pair-list rebuild if it moved more than half the skin since the
+    last one (small bodies by bounding sphere, rotation-free; large ones add bound × angle), and
+    for a new sub-contact list if a point of it may have moved more than half the list margin
+    (COM displacement + bound × angle bounds every point's)."""
     i = wp.tid()
-    d = wp.length(x[i] - x_ref[i])
-    rb = large_bound[i]
+    d = wp.length(x[i] - m.x_pairs[i])
+    rb = m.large_bound[i]
     if rb > F0:
-        dq = q[i] * wp.quat_inverse(q_ref[i])
-        d = d + rb * wp.float64(2.0) * wp.acos(wp.min(wp.abs(dq[3]), wp.float64(1.0)))
-    if d > half_skin:
-        cond[0] = 1
+        d = d + rb * rotation_angle(q[i], m.q_pairs[i])
+    if d > m.half_skin:
+        rebuild[0] = 1
+    if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > m.half_margin:
+        relist[0] = 1
 
 
 @wp.func

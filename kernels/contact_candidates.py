@@ -17,7 +17,7 @@ import warp as wp
 
 from .contact import ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import OUTSIDE_BITS, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .narrow_phase import OUTSIDE_BITS, beyond_a_plane, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -104,14 +104,15 @@ def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, re
 
 
 @wp.func
-def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, hist: History, work: EdgeWork,
-              errors: wp.array(dtype=wp.int32)):
+def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margin: wp.float64, hist: History,
+              work: EdgeWork, errors: wp.array(dtype=wp.int32)):
     """One pair: its vertex candidates into the pool, its candidate edges of A into the edge-pair
-    work list (items), those of B into work.near_b."""
+    work list (items), those of B into work.near_b; every test is a distance test widened by
+    margin [m], so the lists hold while no point of either body moved margin/2."""
     p = pair_pose(bodies, pairs, slot)
     sa = p.sa
     sb = p.sb
-    gap = geom.radius[sa] + geom.radius[sb]
+    gap = geom.radius[sa] + geom.radius[sb] + margin
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
     out_a = outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
@@ -185,16 +186,6 @@ def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWo
     out.a0 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[0]]) + out.p.fr.t_ab
     out.a1 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab
     return out
-
-
-@wp.func
-def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
-    """p (shape's frame) lies more than margin outside some face plane of the shape."""
-    f0 = geom.face_start[shape]
-    for f in range(geom.face_count[shape]):
-        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
-            return True
-    return False
 
 
 @wp.func
@@ -311,15 +302,15 @@ def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 
 
 @wp.kernel
-def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist: History,
-                      work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
+def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, margin: wp.float64,
+                      hist: History, work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
     """Pairs kept by the cull (workers: as contact.vertex_contact_forces): vertex candidates into
     this step's list (hist.used zeroed before), candidate edges into the edge-pair work list
     (work.n zeroed before); entries or items that do not fit are dropped and flagged
     (ERR_POOL_OVERFLOW)."""
     i = wp.tid()
     while i < touching.n[0]:
-        list_pair(geom, bodies, pairs, touching.slot[i], hist, work, errors)
+        list_pair(geom, bodies, pairs, touching.slot[i], margin, hist, work, errors)
         i += workers
 
 
@@ -334,3 +325,42 @@ def reserve_edge_pairs(touching: SlotList, hist: History, errors: wp.array(dtype
         hist.e_count[slot] = r[1]
         i += workers
 
+
+
+@wp.kernel
+def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: int):
+    """Every step, before the edge-pair count: this step's side of the list gets the kept pairs'
+    edge-pair counts and stiffness sums zeroed, its edge family emptied, no passing items."""
+    i = wp.tid()
+    if i == 0:
+        hist.used[1] = 0
+        work.passing.n[0] = 0
+    while i < touching.n[0]:
+        slot = touching.slot[i]
+        hist.e_count[slot] = 0
+        hist.stiff[slot] = F0
+        i += workers
+
+
+@wp.kernel
+def keep_vertex_list(listed: SlotList, src: History, dst: History, lists_made: wp.array(dtype=wp.int32),
+                     workers: int):
+    """After the step that made the sub-contact list (into src): its vertex family and the
+    per-slot ranges of every listed slot copied into the other side of the double buffer (dst),
+    so that both sides hold the same vertex list until the next listing; counts the listings."""
+    i = wp.tid()
+    if i == 0:
+        dst.used[0] = src.used[0]
+        lists_made[0] = lists_made[0] + 1
+    j = i
+    while j < wp.min(src.used[0], src.v_cap):
+        dst.slot[j] = src.slot[j]
+        dst.feature[j] = src.feature[j]
+        j += workers
+    k = i
+    while k < listed.n[0]:
+        s = listed.slot[k]
+        dst.v_start[s] = src.v_start[s]
+        dst.v_count[s] = src.v_count[s]
+        dst.e_count[s] = src.e_count[s]  # zero for a slot the cull dropped: no stale edge range
+        k += workers

@@ -1,8 +1,8 @@
-"""Per-step cull of the potential-pair list (SPEC §3): a thread per listed pair (pairs held by an
-intact bond are not listed: broad_phase.list_slots, ContactHandover) drops pairs whose bounding
-spheres are apart and pairs split by a face plane (separating axis), and queues the rest for the
-candidate list (contact_candidates), so that its threads all carry a pair that may touch (full
-warps on a GPU)."""
+"""Cull of the potential-pair list (SPEC §3), run when the sub-contact list is made: a thread per
+listed pair (pairs held by an intact bond are not listed: broad_phase.list_slots, ContactHandover)
+drops pairs whose bounding spheres are more than the list margin apart and pairs split by a face
+plane with that margin (separating axis), and queues the rest for the candidate list
+(contact_candidates), so that its threads all carry a pair that may touch (full warps on a GPU)."""
 import warp as wp
 
 from .contact import Bodies, History, PairList, SlotList, pair_frames
@@ -13,8 +13,8 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, hist_out: History,
-              touching: SlotList):
+def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margin: wp.float64,
+              hist_out: History, touching: SlotList):
     hist_out.v_count[slot] = 0
     hist_out.e_count[slot] = 0
     hist_out.stiff[slot] = F0
@@ -24,11 +24,11 @@ def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, h
     sb = bodies.shape[b]
     xa = bodies.x[a]
     xb = bodies.x[b]
-    if wp.length(xb - xa) > geom.bound[sa] + geom.bound[sb]:
+    if wp.length(xb - xa) > geom.bound[sa] + geom.bound[sb] + margin:
         return
     qa = bodies.q[a]
     qb = bodies.q[b]
-    gap = geom.radius[sa] + geom.radius[sb]
+    gap = geom.radius[sa] + geom.radius[sb] + margin
     fr = pair_frames(xa, qa, xb, qb)
     if separated(geom, sa, sb, fr.R_ab, fr.t_ab, gap):
         return
@@ -43,14 +43,17 @@ def cull_pairs(
     bodies: Bodies,
     pairs: PairList,
     listed: SlotList,
+    margin: wp.float64,
     hist_out: History,
     touching: SlotList,
     workers: int,
 ):
     """Listed pairs, `workers` threads each taking every workers-th (see
-    contact.vertex_contact_forces). Also clears each listed slot's sub-contact counts and stiffness
-    for this step (written again for the pairs it keeps)."""
+    contact.vertex_contact_forces). Pairs within `margin` [m] of touching are kept (see
+    collision.CollisionPipeline: the lists made from them hold while no point moved margin/2).
+    Also clears each listed slot's sub-contact counts and stiffness (written again for the pairs
+    it keeps)."""
     k = wp.tid()
     while k < listed.n[0]:
-        cull_pair(geom, bodies, pairs, listed.slot[k], hist_out, touching)
+        cull_pair(geom, bodies, pairs, listed.slot[k], margin, hist_out, touching)
         k += workers

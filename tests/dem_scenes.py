@@ -283,3 +283,19 @@ def spin(model, state, sim, n_steps):
     inertia = model.inertia_host[0]
     L_world = np.einsum("nij,nj->ni", R, w_body * inertia)
     return w_body, L_world
+
+
+def open_box(b, material: int, inner, t: float = 0.2, radius: float = 0.01) -> None:
+    """Fixed floor and four walls (thickness t) around an inner box inner = (lx, ly, lz) [m] whose
+    floor top is at z = 0, centred on x = y = 0."""
+    lx, ly, lz = inner
+    for size, at in [((lx + 2 * t, ly + 2 * t, t), (0, 0, -t / 2)), ((t, ly + 2 * t, lz), (-(lx + t) / 2, 0, lz / 2)),
+                     ((t, ly + 2 * t, lz), ((lx + t) / 2, 0, lz / 2)), ((lx, t, lz), (0, -(ly + t) / 2, lz / 2)),
+                     ((lx, t, lz), (0, (ly + t) / 2, lz / 2))]:
+        b.add_body(shapes.box(size, radius), material, position=at, kind="fixed")
+
+
+def mixed_kinds() -> list:
+    """A 10 cm cube, a hexagonal prism and a random hull of 10 points (the pour tests' grains)."""
+    return [shapes.box((0.1, 0.1, 0.1), 0.01), shapes.regular_prism(6, 0.06, 0.08, 0.01),
+            shapes.convex_hull(np.random.default_rng(3).normal(0, 0.03, (10, 3)), 0.006)]

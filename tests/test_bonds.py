@@ -319,8 +319,9 @@ def test_confined_shear_mohr_coulomb(device, placement):
         dict(body=1, point=face, force0=(-sigma_c * area, 0.0, 0.0)),
         dict(body=1, point=face, stiffness=(0.0, k_t, k_t), velocity=(0.0, slide / t_fail, 0.0)),
     ], ramp_time=0.1 * t_fail)
-    # no rebuild on the interval: only the bond kernel's hand-over can give the pair to contact
-    sim = simulator(s, [loads, DragPhase(s.model, 0.2 * w0)], block_steps=2, rebuild_interval=10**9)
+    # no rebuild on the interval, and a sub-contact list margin (1 m) that no motion here uses up:
+    # only the bond kernel's hand-over can give the pair to contact (the slot and a new list)
+    sim = simulator(s, [loads, DragPhase(s.model, 0.2 * w0)], block_steps=2, rebuild_interval=10**9, list_margin=1.0)
     rec = []
     while s.phase.broken_counts()["bonds"] == 0 and sim.time < 2 * t_fail:
         sim.run(2)

@@ -1,6 +1,8 @@
 """Whole-scene checks of the contact model: resting manifolds, edge crossings, energy
 conservation of a frictionless gas, and a 1,000-body pour (SPEC §3, §5)."""
 import math
+import os
+import sys
 
 import numpy as np
 import pytest
@@ -11,6 +13,9 @@ from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.generators import pour
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
+
+sys.path.insert(0, os.path.dirname(__file__))
+from dem_scenes import mixed_kinds, open_box  # noqa: E402
 
 
 def kinetic_energy(model, s, bodies=None):
@@ -160,14 +165,8 @@ def test_pour_of_1000_bodies_settles(device):
     ice = b.add_material(Material("ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.3))
     inner = (5.4, 5.4, 0.5)
     lx, ly, lz = inner
-    t = 0.2
-    for size, at in [((lx + 2 * t, ly + 2 * t, t), (0, 0, -t / 2)), ((t, ly + 2 * t, lz), (-(lx + t) / 2, 0, lz / 2)),
-                     ((t, ly + 2 * t, lz), ((lx + t) / 2, 0, lz / 2)), ((lx, t, lz), (0, -(ly + t) / 2, lz / 2)),
-                     ((lx, t, lz), (0, (ly + t) / 2, lz / 2))]:
-        b.add_body(shapes.box(size, 0.01), ice, position=at, kind="fixed")
-    kinds = [shapes.box((0.1, 0.1, 0.1), 0.01), shapes.regular_prism(6, 0.06, 0.08, 0.01),
-             shapes.convex_hull(np.random.default_rng(3).normal(0, 0.03, (10, 3)), 0.006)]
-    pour(b, kinds, ice, 1000, inner, spacing=0.175, base_height=0.05, speed=0.2, seed=5)
+    open_box(b, ice, inner)
+    pour(b, mixed_kinds(), ice, 1000, inner, spacing=0.175, base_height=0.05, speed=0.2, seed=5)
     model, state = b.finalize(device)
     sim = Simulator(model, state, reference_speed=2.5)
     dyn = model.body_kind == 0

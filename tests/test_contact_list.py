@@ -1,0 +1,112 @@
+"""The sub-contact list kept over steps (collision.CollisionPipeline, list_margin): a kept list
+gives the forces of a list made afresh with no margin, and the motion check asks for a new list
+when a body's translation or rotation may have used up half the margin."""
+import os
+import sys
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.generators import pour
+from dpdem_warp.materials import Material
+from dpdem_warp.simulator import Simulator
+
+sys.path.insert(0, os.path.dirname(__file__))
+from dem_scenes import mixed_kinds, open_box  # noqa: E402
+
+
+def falling_pour(device, **options):
+    """300 mixed polyhedra dropped at 1 m/s into a 1.2 m box: impacts, sliding and rolling."""
+    b = ModelBuilder()
+    ice = b.add_material(Material("ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.3))
+    inner = (1.2, 1.2, 1.0)
+    open_box(b, ice, inner)
+    pour(b, mixed_kinds(), ice, 300, inner, spacing=0.16, base_height=0.02, speed=1.0, seed=2)
+    model, state = b.finalize(device)
+    return Simulator(model, state, reference_speed=3.0, use_graph=False, **options)
+
+
+def contact_forces(sim, margin=None):
+    """Force and torque of one contact pass from the current state and history, with the list the
+    pipeline holds (margin None) or made afresh with that margin; every array is put back after."""
+    c = sim.collision
+    saved = {k: a.numpy().copy() for k, a in sim.checkpoint_arrays().items()}
+    parity, kept_margin = c.parity, c.list_margin
+    sim.state.f.zero_()
+    sim.state.t.zero_()
+    if margin is not None:
+        c.list_margin = margin
+        c.relist_flag.fill_(1)
+    c.contact(sim.bodies, sim.law)
+    out = sim.state.f.numpy().copy(), sim.state.t.numpy().copy()
+    for k, a in sim.checkpoint_arrays().items():
+        a.assign(saved[k])
+    c.parity, c.list_margin = parity, kept_margin
+    return out
+
+
+def test_kept_list_gives_the_forces_of_a_fresh_one(device):
+    """Along a pour (grains falling at up to 2.5 m/s into a pile), at steps that keep a list made
+    steps before (a 3 mm margin, half a grain's dilation radius, lasts ~20 steps here): forces and
+    torques equal those of a list made at that step with no margin, to summation order (the kept
+    list holds every sub-contact that touches, plus some that do not)."""
+    sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
+    c = sim.collision
+    sim.run(int(0.25 / sim.dt))  # the lower layers have landed, the upper ones are falling onto them
+    lists0, steps0 = int(c.lists_made.numpy()[0]), sim.steps_done
+    checked = 0
+    for _ in range(12):
+        sim.run(23)
+        c.update_pairs(sim.state, sim.bodies, conditional_rebuild=False)  # the next step's checks
+        if c.relist_flag.numpy()[0] or c.cond.numpy()[0]:
+            continue
+        f_kept, t_kept = contact_forces(sim)
+        f_new, t_new = contact_forces(sim, margin=0.0)
+        scale_f, scale_t = np.abs(f_new).max(), np.abs(t_new).max()
+        assert scale_f > 1.0  # contacts are loaded (not a vacuous comparison)
+        # round-off: the same sub-contact forces summed in another order (~1e-16 relative each;
+        # a missed sub-contact changes a body's force by a whole contact force, > 1e-3 of the largest)
+        np.testing.assert_allclose(f_kept, f_new, rtol=0, atol=1e-9 * scale_f)
+        np.testing.assert_allclose(t_kept, t_new, rtol=0, atol=1e-9 * scale_t)
+        checked += 1
+    steps = sim.steps_done - steps0
+    lists = int(c.lists_made.numpy()[0]) - lists0
+    print(f"{checked} checks; {lists} lists in {steps} steps (margin {c.list_margin:.1e} m)")
+    assert checked >= 6
+    assert lists < steps / 3  # the lists are kept (else the comparison tests nothing)
+
+
+@pytest.mark.parametrize("motion", ["translation", "rotation"])
+def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
+    """A body moved just under half the list margin keeps the list; just over asks for a new one,
+    by translating its COM or by turning it about its COM (a point at the bounding radius moves
+    bound × angle)."""
+    sim = falling_pour(device)
+    c = sim.collision
+    sim.step()  # the first step makes the list
+    c.relist_flag.zero_()
+    body = int(np.flatnonzero(sim.model.body_kind == 0)[0])
+    half = 0.5 * c.list_margin
+    x0, q0 = sim.state.x.numpy().copy(), sim.state.q.numpy().copy()
+    for factor, expected in ((0.99, 0), (1.01, 1)):
+        x, q = x0.copy(), q0.copy()
+        if motion == "translation":
+            x[body] = c.motion.x_list.numpy()[body] + factor * half * np.array([0.6, 0.0, 0.8])
+            q[body] = c.motion.q_list.numpy()[body]
+        else:
+            angle = factor * half / sim.model.bounds[body]
+            q[body] = (Rotation.from_rotvec([0.0, angle, 0.0]) * Rotation.from_quat(c.motion.q_list.numpy()[body])).as_quat()
+            x[body] = c.motion.x_list.numpy()[body]
+        sim.state.x.assign(x)
+        sim.state.q.assign(q)
+        c.relist_flag.zero_()
+        c.update_pairs(sim.state, sim.bodies, conditional_rebuild=False)
+        assert int(c.relist_flag.numpy()[0]) == expected, f"{motion} by {factor} × half the margin"
+
+
+def test_list_margin_is_checked():
+    sim_args = dict(list_margin=-1e-3)
+    with pytest.raises(ValueError, match="list_margin"):
+        falling_pour("cpu", **sim_args)
