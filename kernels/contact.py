@@ -469,53 +469,23 @@ def material_pair(bodies: Bodies, law: ContactLaw, p: PairPose) -> int:
     return bodies.material[p.a] * law.n_mat + bodies.material[p.b]
 
 
-@wp.struct
-class PairLoad:
-    """Force and torque a run of one pair's entries adds to its two bodies (world, about each COM),
-    and the sum of their w k_n; added by atomics once per run instead of once per entry."""
-
-    fa: wp.vec3d  # [N]
-    ta: wp.vec3d  # [N m]
-    fb: wp.vec3d
-    tb: wp.vec3d
-    stiff: wp.float64  # [N/m^1.5]
-    touched: int  # 1 once a touching entry was added
+@wp.func
+def entry_pose(bodies: Bodies, pairs: PairList, hist: History, e: int) -> PairPose:
+    """Pose of the pair that owns pool entry e."""
+    return pair_pose(bodies, pairs, hist.slot[e])
 
 
 @wp.func
-def no_load() -> PairLoad:
-    out = PairLoad()
-    z = wp.vec3d(F0, F0, F0)
-    out.fa = z
-    out.ta = z
-    out.fb = z
-    out.tb = z
-    out.stiff = F0
-    out.touched = 0
-    return out
-
-
-@wp.func
-def apply_load(bodies: Bodies, hist_out: History, p: PairPose, slot: int, load: PairLoad):
-    if load.touched == 0:
-        return
-    wp.atomic_add(bodies.f, p.b, load.fb)
-    wp.atomic_add(bodies.t, p.b, load.tb)
-    wp.atomic_add(bodies.f, p.a, load.fa)
-    wp.atomic_add(bodies.t, p.a, load.ta)
-    wp.atomic_add(hist_out.stiff, slot, load.stiff)
-
-
-@wp.func
-def entry_load(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History,
-               hist_out: History, e: int, load: PairLoad) -> PairLoad:
-    """load plus sub-contact g of pool entry e, if it touches; its spring δ_s goes into the entry
-    (found last step among the pair's entries of the same family; zero if it does not touch: the
-    vertex family is kept over steps). The elastic part is −∇(w φ): w times the Hertz force plus
-    φ times minus the weight's gradient."""
+def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History,
+                    hist_out: History, e: int):
+    """Sub-contact g of pool entry e, if it touches: its force and torque on both bodies by atomics,
+    its spring δ_s into the entry (found last step among the pair's entries of the same family;
+    zero if it does not touch: the vertex family is kept over steps), its stiffness into the
+    pair's sum. The elastic part is −∇(w φ): w times the Hertz force plus φ times minus the
+    weight's gradient."""
     if g.valid == 0:
         hist_out.slip[e] = wp.vec3d(F0, F0, F0)
-        return load
+        return
     slot = hist_out.slot[e]
     start = hist_in.v_start[slot]
     count = hist_in.v_count[slot]
@@ -532,63 +502,46 @@ def entry_load(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, his
     sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, slip_old)
     f = sf.f_visc + sf.f_el * g.n
     phi = TWO_FIFTHS * sf.f_el * g.delta / g.weight  # unweighted Hertz energy 2/5 k_n δ^2.5
+    wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)
+    wp.atomic_add(bodies.t, p.b, wp.cross(rb, f) - phi * g.dw_tb)
+    wp.atomic_add(bodies.f, p.a, -f - phi * g.dw_xa)
+    wp.atomic_add(bodies.t, p.a, -wp.cross(ra, f) - phi * g.dw_ta)
     hist_out.slip[e] = sf.slip
-    out = PairLoad()
-    out.fb = load.fb + f - phi * g.dw_xb
-    out.tb = load.tb + wp.cross(rb, f) - phi * g.dw_tb
-    out.fa = load.fa - f - phi * g.dw_xa
-    out.ta = load.ta - wp.cross(ra, f) - phi * g.dw_ta
-    out.stiff = load.stiff + hertz_stiffness(law, mp, g)
-    out.touched = 1
-    return out
+    wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
-def entry_force_kernel(vertex: bool, run: int):
+def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (entries below
-    v_cap) or edge pairs (the rest). `workers` threads each take runs of `run` consecutive entries,
-    every workers-th run: a fixed launch whatever the count (capturable), one thread on CPU (a CPU
-    launch copies the struct arguments per thread, ~70 ns). A pair's entries are contiguous, so a
-    run mostly belongs to one pair: its pose is computed once and its load added by one set of
-    atomics (a pair's bodies are the same addresses for all its entries: same-address atomics
-    serialise). Only that family's path is compiled in (the edge path needs far more registers:
-    246, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90, at 7cbc1e5) spills
-    ~0.3 kB but fits 512 threads per SM instead of 448; measured on the H100, 1e5-body settled
-    pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)."""
+    v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th entry: a fixed
+    launch whatever the count (capturable), one thread on CPU (a CPU launch copies the struct
+    arguments per thread, ~70 ns). Only that family's path is compiled in (the edge path needs
+    far more registers: 246, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
+    at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on the H100,
+    1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)."""
 
-    @wp.kernel(name=("vertex_contact_forces" if vertex else "edge_contact_forces") + f"_run{run}",
+    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces",
                cuda_max_registers=128 if vertex else None)
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                      hist_out: History, workers: int):
-        begin = int(0)
+        j = wp.tid()
         n = wp.min(hist_out.used[0], hist_out.v_cap)
         if wp.static(not vertex):
-            begin = hist_out.v_cap
+            j = hist_out.v_cap + wp.tid()
             n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
-        j = begin + wp.tid() * run
         while j < n:
-            slot = hist_out.slot[j]
-            p = pair_pose(bodies, pairs, slot)
-            load = no_load()
-            for e in range(j, wp.min(j + run, n)):
-                if hist_out.slot[e] != slot:  # the run enters the next pair: settle this one
-                    apply_load(bodies, hist_out, p, slot, load)
-                    slot = hist_out.slot[e]
-                    p = pair_pose(bodies, pairs, slot)
-                    load = no_load()
-                if wp.static(vertex):
-                    g = vertex_feature(geom, p, hist_out.feature[e], law.blend)
-                else:
-                    g = edge_feature(geom, p, hist_out.feature[e], law.blend)
-                load = entry_load(bodies, law, p, g, hist_in, hist_out, e, load)
-            apply_load(bodies, hist_out, p, slot, load)
-            j += workers * run
+            p = entry_pose(bodies, pairs, hist_out, j)
+            if wp.static(vertex):
+                g = vertex_feature(geom, p, hist_out.feature[j], law.blend)
+            else:
+                g = edge_feature(geom, p, hist_out.feature[j], law.blend)
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, j)
+            j += workers
 
     return entry_forces
 
 
-RUN = 1  # entries per run of the force kernels (see entry_force_kernel)
-vertex_contact_forces = entry_force_kernel(True, RUN)
-edge_contact_forces = entry_force_kernel(False, RUN)
+vertex_contact_forces = entry_force_kernel(True)
+edge_contact_forces = entry_force_kernel(False)
 
 
 @wp.func
