@@ -134,15 +134,14 @@ def bench_one(n: int, args, order: str) -> dict:
         split["zero_forces"] = run_phase(lambda: (state.f.zero_(), state.t.zero_()))
         split["broad_phase_check"] = run_phase(lambda: sim.collision.update_pairs(state, bodies, conditional_rebuild=False))
         split["contact"] = run_phase(lambda: sim.collision.contact(bodies, sim.law))
-        c = sim.collision
-        if hasattr(c, "list_contacts"):  # making the sub-contact list, per listing (the loop: see bench_pour)
-            split["list"] = run_phase(lambda: c.list_contacts(bodies))
-            c.relist_flag.fill_(1)
-        if wp.get_device(dev).is_cuda:  # the contact phase per kernel, from CUDA events [s per step]
+        cuda = wp.get_device(dev).is_cuda
+        if cuda:  # the contact phase per kernel (steps that keep their list), from CUDA events [s per step]
             out["contact_kernels_s"] = kernel_times(lambda: c.contact(bodies, sim.law), k)
-            if hasattr(c, "list_contacts"):
+        if hasattr(c, "list_contacts"):  # making the sub-contact list, per listing (the loops: see bench_pour)
+            split["list"] = run_phase(lambda: c.list_contacts(bodies))
+            if cuda:
                 out["list_kernels_s"] = kernel_times(lambda: c.list_contacts(bodies), k)
-                c.relist_flag.fill_(1)
+            c.relist_flag.fill_(1)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
         def integrate():

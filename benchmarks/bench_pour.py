@@ -106,15 +106,15 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     pose = {k: wp.clone(getattr(state, k)) for k in ("x", "q", "v", "w")}
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
+    cuda = wp.get_device(device).is_cuda
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
+    if cuda:  # per kernel of the contact phase (steps that keep their list), from CUDA events [s per step]
+        res["contact_kernels_s"] = kernel_times(lambda: c.contact(sim.bodies, sim.law), reps)
     if hasattr(c, "list_contacts"):  # making the sub-contact list (cull + candidates), per listing
         res["phase_list_s"] = timed(lambda: [c.list_contacts(sim.bodies) for _ in range(reps)], repeats, device) / reps
-        c.relist_flag.fill_(1)  # the loop left the two sides of the buffer with different lists: list again
-    if wp.get_device(device).is_cuda:  # per kernel of the contact phase, from CUDA events [s per step]
-        res["contact_kernels_s"] = kernel_times(lambda: c.contact(sim.bodies, sim.law), reps)
-        if hasattr(c, "list_contacts"):
+        if cuda:
             res["list_kernels_s"] = kernel_times(lambda: c.list_contacts(sim.bodies), reps)
-            c.relist_flag.fill_(1)
+        c.relist_flag.fill_(1)  # the loops left the two sides of the buffer with different lists: list again
 
     def integrate():
         for _ in range(reps):

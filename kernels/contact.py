@@ -19,8 +19,8 @@ import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, beyond_a_plane, bounding_reach, crossed_normal, edge_vs_edge,
-                           plane_distance, vertex_vs_polyhedron)
+from .narrow_phase import (KIND_EDGE, KIND_FACE, bounding_reach, crossed_normal, edge_vs_edge, plane_distance,
+                           vertex_vs_polyhedron)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -169,7 +169,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         return out
     efa = geom.edge_f[geom.edge_start[sa] + ea]
     p = wp.quat_rotate(R_ba, eh.pb) + t_ba
-    h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa])
+    h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa], wp.float64(1.0e300))
     near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
         h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
     if not near_a:
@@ -231,9 +231,9 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     gap = rv + rp
     vb = geom.vert[geom.vert_start[sv] + kv]
     p = wp.quat_rotate(R_vp, vb) + t_vp
-    if wp.length(p) > bounding_reach(geom, sp, gap) or beyond_a_plane(geom, sp, p, gap):
-        return out  # farther than gap from P: the sphere and plane tests before the closest feature
-    h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp])
+    if wp.length(p) > bounding_reach(geom, sp, gap):
+        return out
+    h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap)  # past gap: no contact
     out.delta = gap - h.sep
     if out.delta <= F0:
         return out

@@ -44,8 +44,10 @@ def beyond_a_plane(g: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64
 
 
 @wp.func
-def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64) -> VertexHit:
-    """Closest feature of shape's base polyhedron to point p (shape's body frame)."""
+def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, cutoff: wp.float64) -> VertexHit:
+    """Closest feature of shape's base polyhedron to point p (shape's body frame). A point more
+    than cutoff outside a face plane returns at once with that plane distance as sep (a lower
+    bound of its distance: a caller that needs no more than "farther than cutoff")."""
     hit = VertexHit()
     f0 = g.face_start[shape]
     nf = g.face_count[shape]
@@ -55,6 +57,13 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     face_s = wp.float64(1.0e300)
     for f in range(nf):
         s = wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f]
+        if s > cutoff:
+            hit.sep = s
+            hit.normal = g.face_normal[f0 + f]
+            hit.point = p - s * hit.normal
+            hit.kind = KIND_FACE
+            hit.feature = f
+            return hit
         if s > best_s:
             best_s = s
             best_f = f
