@@ -110,3 +110,28 @@ def test_list_margin_is_checked():
     sim_args = dict(list_margin=-1e-3)
     with pytest.raises(ValueError, match="list_margin"):
         falling_pour("cpu", **sim_args)
+
+
+def test_captured_blocks_list_as_direct_steps(device):
+    """The listing sits in a conditional node of the captured block (CPU graphs here, CUDA graphs
+    on a GPU): from one landed state, three captured blocks of 20 steps end where 60 directly
+    launched steps end. The two schedules may make a list a step apart (a rebuild waits for the
+    block's end), which changes nothing but the order of sums: positions agree to 1e-12 m
+    (round-off of ~1e-16 relative on ~1 m, grown over 60 steps of a contact network)."""
+    land = falling_pour(device, list_margin=3e-3)
+    land.run(int(0.25 / land.dt))
+    arrays = {k: a.numpy().copy() for k, a in land.checkpoint_arrays().items()}
+    scalars = land.checkpoint_scalars()
+    out = []
+    for use_graph in (True, False):
+        sim = falling_pour(device, list_margin=3e-3, block_steps=20)
+        sim.use_graph = use_graph
+        sim.restore(arrays, scalars)
+        lists0 = int(sim.collision.lists_made.numpy()[0])
+        sim.run(60)
+        out.append((sim, int(sim.collision.lists_made.numpy()[0]) - lists0))
+    (graph, lists_graph), (direct, lists_direct) = out
+    assert graph.steps_done == direct.steps_done
+    assert 0 < lists_graph < 30 and 0 < lists_direct < 30  # lists are made, and kept
+    assert np.abs(direct.state.f.numpy()).max() > 1.0  # in contact
+    np.testing.assert_allclose(graph.state.x.numpy(), direct.state.x.numpy(), rtol=0, atol=1e-12)
