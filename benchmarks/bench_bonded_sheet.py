@@ -141,7 +141,7 @@ def bench_one(n: int, args, order: str) -> dict:
             split["list"] = run_phase(lambda: c.list_contacts(bodies))
             if cuda:
                 out["list_kernels_s"] = kernel_times(lambda: c.list_contacts(bodies), k)
-            c.relist_flag.fill_(1)
+            c.list_due.fill_(1)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
         def integrate():

@@ -114,7 +114,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
         res["phase_list_s"] = timed(lambda: [c.list_contacts(sim.bodies) for _ in range(reps)], repeats, device) / reps
         if cuda:
             res["list_kernels_s"] = kernel_times(lambda: c.list_contacts(sim.bodies), reps)
-        c.relist_flag.fill_(1)  # the loops left the two sides of the buffer with different lists: list again
+        c.list_due.fill_(1)  # the loops left the two sides of the buffer with different lists: list again
 
     def integrate():
         for _ in range(reps):

@@ -121,7 +121,7 @@ class CollisionPipeline:
         self.motion.q_list = wp.zeros_like(state.q)
         self.motion.bound = wp.array(bounds, dtype=wp.float64, device=dev)
         self.motion.half_margin = 0.5 * self.list_margin
-        self.relist_flag = wp.ones(1, dtype=wp.int32, device=dev)  # make the sub-contact list this step
+        self.list_due = wp.ones(1, dtype=wp.int32, device=dev)  # make the sub-contact list this step
         self.lists_made = wp.zeros(1, dtype=wp.int32, device=dev)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
         self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -137,7 +137,7 @@ class CollisionPipeline:
         self.handover = bp.ContactHandover()  # the bond kernel lists the pair of a bond that fully failed
         self.handover.bond_slot = wp.full(self.bond_intact.shape[0], -1, dtype=wp.int32, device=dev)
         self.handover.listed = self.listed
-        self.handover.relist = self.relist_flag
+        self.handover.list_due = self.list_due
         self.n_rebuilds = 0
 
     def _empty_adjacency(self, n):
@@ -174,7 +174,7 @@ class CollisionPipeline:
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
         self.relist()
-        self.relist_flag.fill_(1)  # the slots changed: the sub-contact list is made again
+        self.list_due.fill_(1)  # the slots changed: the sub-contact list is made again
         wp.copy(self.motion.x_pairs, state.x)
         wp.copy(self.motion.q_pairs, state.q)
         self.steps_since.zero_()
@@ -193,7 +193,7 @@ class CollisionPipeline:
         flag a new sub-contact list when a body may have moved half the list margin."""
         dev = self.model.device
         wp.launch(bp.rebuild_due, 1, [self.steps_since, self.interval, self.cond], device=dev)
-        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.cond, self.relist_flag],
+        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.cond, self.list_due],
                   device=dev)
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
@@ -222,7 +222,7 @@ class CollisionPipeline:
         """After the step that made the list: its vertex family into the other side, flag down."""
         self._launch(keep_vertex_list, max(self.hist[0].v_cap, self.model.n_bodies * self.M),
                      [self.listed, self.hist[1 - self.parity], self.hist[self.parity], self.lists_made])
-        self.relist_flag.zero_()
+        self.list_due.zero_()
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
@@ -231,7 +231,7 @@ class CollisionPipeline:
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.capture_if(self.relist_flag, on_true=lambda: self.list_contacts(bodies))
+        wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
@@ -245,7 +245,7 @@ class CollisionPipeline:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
-        wp.capture_if(self.relist_flag, on_true=self._keep_list)
+        wp.capture_if(self.list_due, on_true=self._keep_list)
         self.parity = 1 - self.parity
 
     @property

@@ -34,7 +34,8 @@ class Simulator:
                  reference_speed: float | None = None, calibration_speed: float | None = None,
                  skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
-                 list_margin: float | None = None, phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
+                 list_margin: float | None = None, phases: list | None = None, use_graph: bool | None = None,
+                 block_steps: int = 50):
         self.model, self.state = model, state
         self.device = model.device
         self.phases = list(phases or [])
@@ -150,7 +151,7 @@ class Simulator:
         for name in ("x_pairs", "q_pairs", "x_list", "q_list"):
             out[f"contact/motion/{name}"] = getattr(c.motion, name)
         # the sub-contact list in force (made at an earlier step, kept until the motion check flags)
-        out["contact/relist_flag"] = c.relist_flag
+        out["contact/list_due"] = c.list_due
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
         for name in ("slot", "edge", "near_b", "n"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)

@@ -299,7 +299,7 @@ def bond_forces(
             pair_slot = handover.bond_slot[b]  # contact takes the pair over from the next step on
             if pair_slot >= 0:
                 handover.listed.slot[wp.atomic_add(handover.listed.n, 0, 1)] = pair_slot
-                handover.relist[0] = 1
+                handover.list_due[0] = 1
 
 
 # ----------------------------------------------------------------------------- virtual-test helpers

@@ -27,12 +27,12 @@ class BondAdjacency:
 class ContactHandover:
     """How a fully failed bond hands its pair to contact: per bond its slot in the pair list (-1:
     none), and the slots the cull visits, to which the bond kernel appends that slot (pairs held
-    by an intact bond are left out of them at the rebuild), raising `relist` so that the next
+    by an intact bond are left out of them at the rebuild), raising `list_due` so that the next
     step makes the sub-contact list again."""
 
     bond_slot: wp.array(dtype=wp.int32)
     listed: SlotList
-    relist: wp.array(dtype=wp.int32)  # [1]
+    list_due: wp.array(dtype=wp.int32)  # [1]
 
 
 @wp.kernel
@@ -69,7 +69,7 @@ def rotation_angle(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
 
 @wp.kernel
 def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion,
-                  rebuild: wp.array(dtype=wp.int32), relist: wp.array(dtype=wp.int32)):
+                  rebuild: wp.array(dtype=wp.int32), list_due: wp.array(dtype=wp.int32)):
     """Thread per body: ask for a pair-list rebuild if it moved more than half the skin since the
     last one (small bodies by bounding sphere, rotation-free; large ones add bound × angle), and
     for a new sub-contact list if a point of it may have moved more than half the list margin
@@ -82,7 +82,7 @@ def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: M
     if d > m.half_skin:
         rebuild[0] = 1
     if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > m.half_margin:
-        relist[0] = 1
+        list_due[0] = 1
 
 
 @wp.func

@@ -7,9 +7,10 @@ mapping on the host (dpdem_warp.materials); tangential spring ``F_s* = -k_s |δ_
 ``k_s = r_sn k_n``, plus tangential damping ``-r_sn C_n δ^0.5 v_t`` (a deliberate addition: without it
 a sticking contact oscillates forever), capped by Coulomb ``μ F_n`` (δ_s rescaled to the cap on slip).
 
-Per step: the cull (pair_cull) keeps the pairs that may touch; contact_candidates lists, per
-pair, the features that may touch (vertex sub-contacts and edge pairs, in two families); then one
-thread per listed feature evaluates it (vertex_contact_forces, edge_contact_forces) and adds its
+When the sub-contact list is due (collision.CollisionPipeline): the cull (pair_cull) keeps the
+pairs that may touch and contact_candidates lists, per pair, the features that may touch (vertex
+sub-contacts and edge pairs, in two families), both within the list margin; every step the
+listed edge pairs are tested again exactly, then one thread per listed feature evaluates it (vertex_contact_forces, edge_contact_forces) and adds its
 force and torque to both bodies with atomics. Spreading a pair's features over threads keeps the
 threads of a GPU warp on the same short path instead of one thread looping over every feature of
 its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
@@ -87,10 +88,11 @@ class SlotList:
 class History:
     """One side of the double-buffered sub-contact list, which is also the tangential history.
 
-    Each step every pair left by the cull lists its candidate features (those that may touch) in
-    one pool: vertex sub-contacts in entries [0, v_cap), edge pairs in [v_cap, size); a pair's
-    entries of one family are contiguous. The force pass writes each entry's spring δ_s (zero where
-    the candidate did not touch); the next step finds it by (slot, feature)."""
+    Every pair left by the cull lists its candidate features (those that may touch) in one pool:
+    vertex sub-contacts in entries [0, v_cap), edge pairs in [v_cap, size); a pair's entries of one
+    family are contiguous. The vertex family is listed when the list is made and then held by both
+    sides; the edge family is written every step. The force pass writes each entry's spring δ_s
+    (zero where the candidate did not touch); the next step finds it by (slot, feature)."""
 
     v_start: wp.array(dtype=wp.int32)  # per pair slot: first vertex-family entry
     v_count: wp.array(dtype=wp.int32)  # per pair slot: its number of vertex-family entries
@@ -100,7 +102,7 @@ class History:
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
     slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
-    used: wp.array(dtype=wp.int32)  # [2] entries listed this step: vertex family, edge family
+    used: wp.array(dtype=wp.int32)  # [2] entries listed: vertex family (at the listing), edge family (this step)
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 

@@ -12,12 +12,17 @@ candidate edges of both bodies, one work item per candidate edge of A), count_ed
 per item: its passing edges of B, as bits, and its place in the pair's range), reserve_edge_pairs
 (thread per pair: the range in the pool) and write_edge_pairs (thread per item with a pass, about
 1 in 8). A pair's entries of one family stay contiguous, in no particular order
-(contact.find_slip searches them)."""
+(contact.find_slip searches them).
+
+list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
+distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
+other side of the history buffer. Every step runs clear_pair_sums and the three edge-pair passes
+on the kept items: the edge-pair tests are not distance tests, so they are not widened."""
 import warp as wp
 
 from .contact import ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import OUTSIDE_BITS, beyond_a_plane, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .narrow_phase import OUTSIDE_BITS, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -186,6 +191,16 @@ def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWo
     out.a0 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[0]]) + out.p.fr.t_ab
     out.a1 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab
     return out
+
+
+@wp.func
+def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
+    """p (shape's frame) lies more than margin outside some face plane of the shape."""
+    f0 = geom.face_start[shape]
+    for f in range(geom.face_count[shape]):
+        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
+            return True
+    return False
 
 
 @wp.func

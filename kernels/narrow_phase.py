@@ -34,16 +34,6 @@ class VertexHit:
 
 
 @wp.func
-def beyond_a_plane(g: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
-    """p (shape's frame) lies more than margin outside some face plane of the shape."""
-    f0 = g.face_start[shape]
-    for f in range(g.face_count[shape]):
-        if wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f] > margin:
-            return True
-    return False
-
-
-@wp.func
 def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, cutoff: wp.float64) -> VertexHit:
     """Closest feature of shape's base polyhedron to point p (shape's body frame). A point more
     than cutoff outside a face plane returns at once with that plane distance as sep (a lower

@@ -321,7 +321,8 @@ def test_confined_shear_mohr_coulomb(device, placement):
     ], ramp_time=0.1 * t_fail)
     # no rebuild on the interval, and a sub-contact list margin (1 m) that no motion here uses up:
     # only the bond kernel's hand-over can give the pair to contact (the slot and a new list)
-    sim = simulator(s, [loads, DragPhase(s.model, 0.2 * w0)], block_steps=2, rebuild_interval=10**9, list_margin=1.0)
+    sim = simulator(s, [loads, DragPhase(s.model, 0.2 * w0)], block_steps=2, rebuild_interval=10**9,
+                    list_margin=1.0)
     rec = []
     while s.phase.broken_counts()["bonds"] == 0 and sim.time < 2 * t_fail:
         sim.run(2)

@@ -38,7 +38,7 @@ def contact_forces(sim, margin=None):
     sim.state.t.zero_()
     if margin is not None:
         c.list_margin = margin
-        c.relist_flag.fill_(1)
+        c.list_due.fill_(1)
     c.contact(sim.bodies, sim.law)
     out = sim.state.f.numpy().copy(), sim.state.t.numpy().copy()
     for k, a in sim.checkpoint_arrays().items():
@@ -60,7 +60,7 @@ def test_kept_list_gives_the_forces_of_a_fresh_one(device):
     for _ in range(12):
         sim.run(23)
         c.update_pairs(sim.state, sim.bodies, conditional_rebuild=False)  # the next step's checks
-        if c.relist_flag.numpy()[0] or c.cond.numpy()[0]:
+        if c.list_due.numpy()[0] or c.cond.numpy()[0]:
             continue
         f_kept, t_kept = contact_forces(sim)
         f_new, t_new = contact_forces(sim, margin=0.0)
@@ -86,7 +86,7 @@ def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
     sim = falling_pour(device)
     c = sim.collision
     sim.step()  # the first step makes the list
-    c.relist_flag.zero_()
+    c.list_due.zero_()
     body = int(np.flatnonzero(sim.model.body_kind == 0)[0])
     half = 0.5 * c.list_margin
     x0, q0 = sim.state.x.numpy().copy(), sim.state.q.numpy().copy()
@@ -97,19 +97,19 @@ def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
             q[body] = c.motion.q_list.numpy()[body]
         else:
             angle = factor * half / sim.model.bounds[body]
-            q[body] = (Rotation.from_rotvec([0.0, angle, 0.0]) * Rotation.from_quat(c.motion.q_list.numpy()[body])).as_quat()
+            turn = Rotation.from_rotvec([0.0, angle, 0.0])
+            q[body] = (turn * Rotation.from_quat(c.motion.q_list.numpy()[body])).as_quat()
             x[body] = c.motion.x_list.numpy()[body]
         sim.state.x.assign(x)
         sim.state.q.assign(q)
-        c.relist_flag.zero_()
+        c.list_due.zero_()
         c.update_pairs(sim.state, sim.bodies, conditional_rebuild=False)
-        assert int(c.relist_flag.numpy()[0]) == expected, f"{motion} by {factor} × half the margin"
+        assert int(c.list_due.numpy()[0]) == expected, f"{motion} by {factor} × half the margin"
 
 
 def test_list_margin_is_checked():
-    sim_args = dict(list_margin=-1e-3)
     with pytest.raises(ValueError, match="list_margin"):
-        falling_pour("cpu", **sim_args)
+        falling_pour("cpu", list_margin=-1e-3)
 
 
 def test_captured_blocks_list_as_direct_steps(device):
