@@ -103,9 +103,11 @@ def contact_stats(sim: Simulator) -> dict:
                touching_pairs_per_body=float(touching.sum() / n_dyn),
                sub_contacts_per_touching_pair=float(count[touching].mean()) if touching.any() else 0.0)
     used = c.hist[c.parity].used.numpy()  # candidate features listed by that step: vertex, edge pairs
-    if len(used) == 2:  # (revisions before the per-feature kernels kept one history count)
+    if len(used) >= 2:  # (revisions before the per-feature kernels kept one history count)
         out.update(vertex_candidates_per_body=float(used[0] / sim.model.n_bodies),
                    edge_candidates_per_body=float(used[1] / sim.model.n_bodies))
+    if len(used) >= 3:  # vertex entries left by that step's screen
+        out["vertex_screened_per_body"] = float(used[2] / sim.model.n_bodies)
     return out
 
 

@@ -46,6 +46,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     g = ShapeGeometry()
     vs, fs, es = [0], [0], [0]
     verts, fn, fd, fvs, fvc, fvi, ev, ef, ve, cen, half = [], [], [], [], [], [], [], [], [], [], []
+    fen, feo, vds, vd = [], [], [0], []
     for s in shapes:
         verts.append(s.vertices)
         fn.append(s.face_normals)
@@ -54,6 +55,16 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
             fvs.append(sum(len(x) for x in fvi))
             fvc.append(len(face))
             fvi.append(np.asarray(face, dtype=np.int32))
+        for normal, face in zip(s.face_normals, s.faces):
+            a = s.vertices[face]
+            inward = np.cross(normal, np.roll(a, -1, axis=0) - a)
+            inward /= np.linalg.norm(inward, axis=1, keepdims=True)
+            fen.append(inward)
+            feo.append(np.einsum("ij,ij->i", inward, a))
+        rel = s.vertices[None, :, :] - s.vertices[:, None, :]  # [v, u] = vertex u - vertex v
+        length = np.linalg.norm(rel, axis=2, keepdims=True)
+        vd.append((rel / np.where(length > 0.0, length, 1.0)).reshape(-1, 3))
+        vds.append(vds[-1] + len(s.vertices) ** 2)
         ev.append(s.edges)
         ef.append(s.edge_faces)
         ve.append(vertex_edge_bits(s))
@@ -78,9 +89,13 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     g.face_vstart = arr(fvs, wp.int32)
     g.face_vcount = arr(fvc, wp.int32)
     g.face_vidx = arr(np.concatenate(fvi), wp.int32)
+    g.face_edge_normal = arr(np.concatenate(fen), wp.vec3d)
+    g.face_edge_offset = arr(np.concatenate(feo), wp.float64)
     g.edge_v = arr(np.concatenate(ev).astype(np.int32), wp.vec2i)
     g.edge_f = arr(np.concatenate(ef).astype(np.int32), wp.vec2i)
     g.vert_edges = arr(np.concatenate(ve), wp.uint64)
+    g.vert_dir_start = arr(vds[:-1], wp.int32)
+    g.vert_dir = arr(np.concatenate(vd), wp.vec3d)
     g.aabb_center = arr(cen, wp.vec3d)
     g.aabb_half = arr(half, wp.vec3d)
     return g

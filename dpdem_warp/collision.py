@@ -11,7 +11,8 @@ from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, clear_pair_sums, count_edge_pairs, keep_vertex_list,
-                                         list_sub_contacts, reserve_edge_pairs, write_edge_pairs)
+                                         list_sub_contacts, reserve_edge_pairs, screen_vertex_entries,
+                                         write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
 
 
@@ -85,7 +86,8 @@ class CollisionPipeline:
             h.slot = wp.zeros(size, dtype=wp.int32, device=dev)
             h.feature = wp.zeros(size, dtype=wp.int32, device=dev)
             h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
-            h.used = wp.zeros(2, dtype=wp.int32, device=dev)
+            h.used = wp.zeros(3, dtype=wp.int32, device=dev)
+            h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
             h.v_cap = v_cap
             return h
 
@@ -226,8 +228,8 @@ class CollisionPipeline:
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
-        sub-contact list is made first when flagged; every step tests the listed edge pairs and
-        evaluates the listed sub-contacts."""
+        sub-contact list is made first when flagged; every step tests the listed edge pairs,
+        screens the listed vertex sub-contacts and evaluates those that pass."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
@@ -239,6 +241,7 @@ class CollisionPipeline:
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
+        launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         if self.diagnostics_on:

@@ -10,10 +10,11 @@ a sticking contact oscillates forever), capped by Coulomb ``μ F_n`` (δ_s resca
 When the sub-contact list is due (collision.CollisionPipeline): the cull (pair_cull) keeps the
 pairs that may touch and contact_candidates lists, per pair, the features that may touch (vertex
 sub-contacts and edge pairs, in two families), both within the list margin; every step the
-listed edge pairs are tested again exactly, then one thread per listed feature evaluates it (vertex_contact_forces, edge_contact_forces) and adds its
-force and torque to both bodies with atomics. Spreading a pair's features over threads keeps the
-threads of a GPU warp on the same short path instead of one thread looping over every feature of
-its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
+listed edge pairs are tested again exactly and the listed vertices screened against the face
+planes, then one thread per feature left evaluates it (vertex_contact_forces,
+edge_contact_forces) and adds its force and torque to both bodies with atomics. Spreading a
+pair's features over threads keeps the threads of a GPU warp on the same short path instead of
+one thread looping over every feature of its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
 next step looks it up by feature in the previous step's list (``hist_in``).
 """
 import warp as wp
@@ -102,7 +103,8 @@ class History:
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
     slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
-    used: wp.array(dtype=wp.int32)  # [2] entries listed: vertex family (at the listing), edge family (this step)
+    used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family (this step), screened
+    screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 
@@ -324,32 +326,64 @@ def pair_pose(bodies: Bodies, pairs: PairList, slot: int) -> PairPose:
     return out
 
 
+@wp.struct
+class VertexSide:
+    """Feature k < V_A + V_B of a pair as (vertex body V, polyhedron body P): vertex kv of shape sv
+    against shape sp; R_vp, t_vp map V's frame into P's, R_pv back; on_a when V is A."""
+
+    on_a: int
+    sv: int
+    sp: int
+    kv: int
+    R_vp: wp.quatd
+    t_vp: wp.vec3d
+    R_pv: wp.quatd
+    qv: wp.quatd
+    qp: wp.quatd
+    xp: wp.vec3d
+
+
+@wp.func
+def vertex_side(geom: ShapeGeometry, p: PairPose, k: int) -> VertexSide:
+    """Vertex k of A against P_B (k < V_A), or vertex k - V_A of B against P_A."""
+    out = VertexSide()
+    nva = geom.vert_count[p.sa]
+    out.on_a = int(k < nva)
+    if k < nva:
+        out.sv = p.sa
+        out.sp = p.sb
+        out.kv = k
+        out.R_vp = p.fr.R_ab
+        out.t_vp = p.fr.t_ab
+        out.R_pv = p.fr.R_ba
+        out.qv = p.qa
+        out.qp = p.qb
+        out.xp = p.xb
+    else:
+        out.sv = p.sb
+        out.sp = p.sa
+        out.kv = k - nva
+        out.R_vp = p.fr.R_ba
+        out.t_vp = p.fr.t_ba
+        out.R_pv = p.fr.R_ab
+        out.qv = p.qb
+        out.qp = p.qa
+        out.xp = p.xa
+    return out
+
+
+@wp.func
+def vertex_point(geom: ShapeGeometry, v: VertexSide) -> wp.vec3d:
+    """The vertex of V in P's frame [m]."""
+    return wp.quat_rotate(v.R_vp, geom.vert[geom.vert_start[v.sv] + v.kv]) + v.t_vp
+
+
 @wp.func
 def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
     """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A."""
-    nva = geom.vert_count[p.sa]
-    on_a = k < nva
-    sv = p.sa
-    sp = p.sb
-    kv = k
-    R_vp = p.fr.R_ab
-    t_vp = p.fr.t_ab
-    R_pv = p.fr.R_ba
-    qv = p.qa
-    qp = p.qb
-    xp = p.xb
-    if not on_a:
-        sv = p.sb
-        sp = p.sa
-        kv = k - nva
-        R_vp = p.fr.R_ba
-        t_vp = p.fr.t_ba
-        R_pv = p.fr.R_ab
-        qv = p.qb
-        qp = p.qa
-        xp = p.xa
-    out = vertex_sub_contact(geom, sv, sp, kv, R_vp, t_vp, R_pv, qv, qp, xp, blend)
-    if not on_a:
+    v = vertex_side(geom, p, k)
+    out = vertex_sub_contact(geom, v.sv, v.sp, v.kv, v.R_vp, v.t_vp, v.R_pv, v.qv, v.qp, v.xp, blend)
+    if v.on_a == 0:
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
         dw_t = out.dw_ta
@@ -513,8 +547,8 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
 
 
 def entry_force_kernel(vertex: bool):
-    """The force kernel of one family of listed sub-contacts: vertex sub-contacts (entries below
-    v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th entry: a fixed
+    """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
+    entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th entry: a fixed
     launch whatever the count (capturable), one thread on CPU (a CPU launch copies the struct
     arguments per thread, ~70 ns). Only that family's path is compiled in (the edge path needs
     far more registers: 246, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
@@ -526,17 +560,20 @@ def entry_force_kernel(vertex: bool):
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                      hist_out: History, workers: int):
         j = wp.tid()
-        n = wp.min(hist_out.used[0], hist_out.v_cap)
+        n = wp.min(hist_out.used[2], hist_out.v_cap)
         if wp.static(not vertex):
             j = hist_out.v_cap + wp.tid()
             n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
         while j < n:
-            p = entry_pose(bodies, pairs, hist_out, j)
+            e = j
             if wp.static(vertex):
-                g = vertex_feature(geom, p, hist_out.feature[j], law.blend)
+                e = hist_out.screened[j]
+            p = entry_pose(bodies, pairs, hist_out, e)
+            if wp.static(vertex):
+                g = vertex_feature(geom, p, hist_out.feature[e], law.blend)
             else:
-                g = edge_feature(geom, p, hist_out.feature[j], law.blend)
-            add_entry_force(bodies, law, p, g, hist_in, hist_out, j)
+                g = edge_feature(geom, p, hist_out.feature[e], law.blend)
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, e)
             j += workers
 
     return entry_forces

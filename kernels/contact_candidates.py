@@ -16,11 +16,14 @@ per item: its passing edges of B, as bits, and its place in the pair's range), r
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
-other side of the history buffer. Every step runs clear_pair_sums and the three edge-pair passes
-on the kept items: the edge-pair tests are not distance tests, so they are not widened."""
+other side of the history buffer. Every step runs clear_pair_sums, the three edge-pair passes
+on the kept items (the edge-pair tests are not distance tests, so they are not widened) and
+screen_vertex_entries, which passes on the listed vertex sub-contacts within the gap of every
+face plane."""
 import warp as wp
 
-from .contact import ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, pair_pose
+from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
+                      pair_pose, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, closest_on_segment
 from .narrow_phase import OUTSIDE_BITS, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
@@ -345,16 +348,37 @@ def reserve_edge_pairs(touching: SlotList, hist: History, errors: wp.array(dtype
 @wp.kernel
 def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: int):
     """Every step, before the edge-pair count: this step's side of the list gets the kept pairs'
-    edge-pair counts and stiffness sums zeroed, its edge family emptied, no passing items."""
+    edge-pair counts and stiffness sums zeroed, its edge family and screened vertex entries
+    emptied, no passing items."""
     i = wp.tid()
     if i == 0:
         hist.used[1] = 0
+        hist.used[2] = 0
         work.passing.n[0] = 0
     while i < touching.n[0]:
         slot = touching.slot[i]
         hist.e_count[slot] = 0
         hist.stiff[slot] = F0
         i += workers
+
+
+@wp.kernel
+def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, hist: History, workers: int):
+    """Every step: the vertex-family entries whose vertex is within the gap of the other body's
+    bounding reach and of every one of its face planes (the first exits of
+    contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
+    The force kernel then runs on the screened entries alone (about half of a dense pile's), so
+    its GPU warps carry few threads that exit at once."""
+    j = wp.tid()
+    while j < wp.min(hist.used[0], hist.v_cap):
+        v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
+        q = vertex_point(geom, v)
+        gap = geom.radius[v.sv] + geom.radius[v.sp]
+        if wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap):
+            hist.slip[j] = wp.vec3d(F0, F0, F0)
+        else:
+            hist.screened[wp.atomic_add(hist.used, 2, 1)] = j
+        j += workers
 
 
 @wp.kernel

@@ -32,28 +32,26 @@ class ShapeGeometry:
     face_vstart: wp.array(dtype=wp.int32)  # into face_vidx
     face_vcount: wp.array(dtype=wp.int32)
     face_vidx: wp.array(dtype=wp.int32)  # local vertex indices, counter-clockwise seen from outside
+    face_edge_normal: wp.array(dtype=wp.vec3d)  # per face_vidx slot k: unit inward normal of the face's edge k -> k+1, in its plane
+    face_edge_offset: wp.array(dtype=wp.float64)  # per face_vidx slot: that normal · vertex k [m]
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
     vert_edges: wp.array(dtype=wp.uint64)  # per vertex: bit e set for the edges e < 64 ending at it
+    vert_dir_start: wp.array(dtype=wp.int32)  # per shape: into vert_dir
+    vert_dir: wp.array(dtype=wp.vec3d)  # [vert_dir_start + v V + u]: unit(vertex u - vertex v), zero for u = v
     aabb_center: wp.array(dtype=wp.vec3d)  # body-frame box around P (for large bodies) [m]
     aabb_half: wp.array(dtype=wp.vec3d)
 
 
 @wp.func
 def point_in_face(g: ShapeGeometry, shape: int, face: int, p: wp.vec3d, tol: wp.float64) -> bool:
-    """True if p, projected along the face normal, lies in the closed face polygon (tol in m)."""
+    """True if p, projected along the face normal, lies in the closed face polygon (tol in m):
+    within tol outside every edge line, by the edges' precomputed inward normals."""
     fi = g.face_start[shape] + face
-    n = g.face_normal[fi]
     vs = g.face_vstart[fi]
-    m = g.face_vcount[fi]
-    v0 = g.vert_start[shape]
     inside = bool(True)
-    for k in range(m):
-        a = g.vert[v0 + g.face_vidx[vs + k]]
-        b = g.vert[v0 + g.face_vidx[vs + (k + 1) % m]]
-        e = b - a
-        inward = wp.cross(n, e)
-        if wp.dot(p - a, inward) < -tol * wp.length(e):
+    for k in range(g.face_vcount[fi]):
+        if wp.dot(p, g.face_edge_normal[vs + k]) - g.face_edge_offset[vs + k] < -tol:
             inside = False
     return inside
 
@@ -79,14 +77,16 @@ class SupportMargin:
 
 @wp.func
 def support_margin(g: ShapeGeometry, shape: int, v: int, n: wp.vec3d) -> SupportMargin:
-    v0 = g.vert_start[shape]
-    pv = g.vert[v0 + v]
+    """Support margin of vertex v in direction n (body frame), over the precomputed unit
+    directions to the other vertices."""
+    nv = g.vert_count[shape]
+    d0 = g.vert_dir_start[shape] + v * nv
     out = SupportMargin()
     out.value = wp.float64(-1.0)
     out.direction = n
-    for k in range(g.vert_count[shape]):
+    for k in range(nv):
         if k != v:
-            d = wp.normalize(g.vert[v0 + k] - pv)
+            d = g.vert_dir[d0 + k]
             m = wp.dot(n, d)
             if m > out.value:
                 out.value = m

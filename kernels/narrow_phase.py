@@ -137,14 +137,17 @@ def edge_vs_edge(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> Edge
     den = aa * ee - bb * bb
     if den <= wp.float64(1.0e-10) * aa * ee:
         return hit
-    s = (bb * ff - cc * ee) / den
-    t = (aa * ff - bb * cc) / den
-    eps = wp.float64(1.0e-9)
-    if s <= eps or s >= F1 - eps or t <= eps or t >= F1 - eps:
+    # s = s_num / den and t = t_num / den, tested against (eps, 1 - eps) before dividing (den > 0):
+    # most candidate pairs fail here
+    s_num = bb * ff - cc * ee
+    t_num = aa * ff - bb * cc
+    lo = wp.float64(1.0e-9) * den
+    hi = den - lo
+    if s_num <= lo or s_num >= hi or t_num <= lo or t_num >= hi:
         return hit
     hit.valid = 1
-    hit.pa = a0 + s * d1
-    hit.pb = b0 + t * d2
+    hit.pa = a0 + (s_num / den) * d1
+    hit.pb = b0 + (t_num / den) * d2
     return hit
 
 

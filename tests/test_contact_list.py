@@ -6,10 +6,13 @@ import sys
 
 import numpy as np
 import pytest
+import warp as wp
 from scipy.spatial.transform import Rotation
 
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.generators import pour
+from dpdem_warp.kernels import contact as ck
+from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
@@ -45,6 +48,38 @@ def contact_forces(sim, margin=None):
         a.assign(saved[k])
     c.parity, c.list_margin = parity, kept_margin
     return out
+
+
+@wp.kernel
+def vertex_entry_touches(geom: ShapeGeometry, bodies: ck.Bodies, law: ck.ContactLaw, pairs: ck.PairList,
+                         hist: ck.History, out: wp.array(dtype=wp.int32)):
+    """1 where listed vertex-family entry j touches now (its full sub-contact evaluation)."""
+    j = wp.tid()
+    if j < hist.used[0]:
+        out[j] = ck.vertex_feature(geom, ck.entry_pose(bodies, pairs, hist, j), hist.feature[j], law.blend).valid
+
+
+def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
+    """The per-step screen (contact_candidates.screen_vertex_entries) passes every listed vertex
+    sub-contact that touches, by the full evaluation of every entry, at steps along the pour; and
+    it does drop entries (about half of a pile's list), so the check is not vacuous."""
+    sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
+    c = sim.collision
+    dropped = touching = 0
+    for _ in range(4):
+        sim.run(int(0.08 / sim.dt))
+        h = c.hist[c.parity]  # the side the last step wrote
+        listed, screened = (int(u) for u in h.used.numpy()[[0, 2]])
+        touches = wp.zeros(h.v_cap, dtype=wp.int32, device=device)
+        wp.launch(vertex_entry_touches, listed, [sim.model.geometry, sim.bodies, sim.law, c.pairs, h, touches],
+                  device=device)
+        passed = np.zeros(listed, dtype=bool)
+        passed[h.screened.numpy()[:screened]] = True
+        touches = touches.numpy()[:listed].astype(bool)
+        assert np.all(passed[touches]), f"{int((touches & ~passed).sum())} touching entries screened out"
+        dropped += listed - screened
+        touching += int(touches.sum())
+    assert touching > 100 and dropped > 100
 
 
 def test_kept_list_gives_the_forces_of_a_fresh_one(device):
