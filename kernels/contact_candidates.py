@@ -18,14 +18,14 @@ list_sub_contacts runs only when the list is made (collision.CollisionPipeline.l
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
 other side of the history buffer. Every step runs clear_pair_sums, the three edge-pair passes
 on the kept items (the edge-pair tests are not distance tests, so they are not widened) and
-screen_vertex_entries, which passes on the listed vertex sub-contacts within the gap of every
-face plane."""
+screen_vertex_entries, the closest-feature search of the listed vertex sub-contacts, which
+passes on those that touch."""
 import warp as wp
 
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
-                      pair_pose, vertex_point, vertex_side)
+                      pair_pose, vertex_hit, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import OUTSIDE_BITS, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .narrow_phase import KIND_FACE, OUTSIDE_BITS, EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -207,23 +207,35 @@ def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.floa
 
 
 @wp.func
-def edge_pair_may_touch(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
-    """Exact pre-tests of contact.edge_sub_contact for A's edge and edge eb of B: the closest
-    points are interior to both edges (edge_vs_edge; about 1 in 7 candidate pairs of a dense pile
-    pass), and not [B's point more than the gap outside a face plane of A (then its distance to
-    P_A exceeds the gap) while A's point is outside a face plane of B (so the edges have not
-    passed through each other)]; the second test drops 60% of what the first keeps."""
+def b_edge_hit(geom: ShapeGeometry, it: EdgeItem, eb: int) -> EdgeHit:
+    """edge_vs_edge of the item's edge of A and edge eb of B (B's frame)."""
+    evb = geom.edge_v[geom.edge_start[it.p.sb] + eb]
+    vb0 = geom.vert_start[it.p.sb]
+    return edge_vs_edge(it.a0, it.a1, geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]])
+
+
+@wp.func
+def planes_allow(geom: ShapeGeometry, it: EdgeItem, eh: EdgeHit) -> bool:
+    """Not [B's point eh.pb more than the gap outside a face plane of A (then its distance to P_A
+    exceeds the gap) while A's point eh.pa is outside a face plane of B (so the edges have not
+    passed through each other)]."""
     sa = it.p.sa
     sb = it.p.sb
-    evb = geom.edge_v[geom.edge_start[sb] + eb]
-    vb0 = geom.vert_start[sb]
-    eh = edge_vs_edge(it.a0, it.a1, geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]])
-    if eh.valid == 0:
-        return False
     gap = geom.radius[sa] + geom.radius[sb]
     if beyond_a_plane(geom, sa, wp.quat_rotate(it.p.fr.R_ba, eh.pb) + it.p.fr.t_ba, gap):
         return not beyond_a_plane(geom, sb, eh.pa, F0)
     return True
+
+
+@wp.func
+def edge_pair_may_touch(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
+    """Exact pre-tests of contact.edge_sub_contact for A's edge and edge eb of B: the closest
+    points are interior to both edges (edge_vs_edge; about 1 in 7 candidate pairs of a dense pile
+    pass) and planes_allow (drops 60% of what the first keeps)."""
+    eh = b_edge_hit(geom, it, eb)
+    if eh.valid == 0:
+        return False
+    return planes_allow(geom, it, eh)
 
 
 @wp.func
@@ -245,14 +257,27 @@ def far_edge_pairs(geom: ShapeGeometry, it: EdgeItem, hist: History, e: int, end
 
 @wp.func
 def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, neb: int) -> wp.uint64:
-    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge."""
-    passed = wp.uint64(0)
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge
+    (edge_pair_may_touch), in two passes: edge_vs_edge over the candidates, then planes_allow over
+    those that pass, the k-th of each thread together, so that the face loops of a GPU warp's
+    threads run in step (one pass took a face loop at every edge where any thread passed)."""
+    crossing = wp.uint64(0)
     for eb in range(wp.min(neb, EDGE_BITS)):
         if (near_b >> wp.uint64(eb)) == wp.uint64(0):
             break
         if has_bit(near_b, eb):
-            if edge_pair_may_touch(geom, it, eb):
-                passed = passed | (wp.uint64(1) << wp.uint64(eb))
+            if b_edge_hit(geom, it, eb).valid != 0:
+                crossing = crossing | (wp.uint64(1) << wp.uint64(eb))
+    passed = wp.uint64(0)
+    rest = crossing
+    eb = int(0)
+    while rest != wp.uint64(0):
+        while not has_bit(rest, eb):
+            eb += 1
+        if planes_allow(geom, it, b_edge_hit(geom, it, eb)):
+            passed = passed | (wp.uint64(1) << wp.uint64(eb))
+        rest = rest & ~(wp.uint64(1) << wp.uint64(eb))
+        eb += 1
     return passed
 
 
@@ -364,20 +389,23 @@ def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: 
 
 @wp.kernel
 def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, hist: History, workers: int):
-    """Every step: the vertex-family entries whose vertex is within the gap of the other body's
-    bounding reach and of every one of its face planes (the first exits of
-    contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
-    The force kernel then runs on the screened entries alone (about half of a dense pile's), so
-    its GPU warps carry few threads that exit at once."""
+    """Every step, the closest-feature search of the listed vertex sub-contacts (contact.vertex_hit):
+    the entries whose vertex is within the gap of the other body go to hist.screened with their
+    feature (hist.screened_hit); the rest do not touch and get a zero spring. The force kernel then
+    runs on the touching entries alone (about half of a dense pile's list) from their feature,
+    without the search's loops: its GPU warps neither carry threads that exit at once nor
+    diverge over the search."""
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
         q = vertex_point(geom, v)
-        gap = geom.radius[v.sv] + geom.radius[v.sp]
-        if wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap):
-            hist.slip[j] = wp.vec3d(F0, F0, F0)
+        h = vertex_hit(geom, v, q)
+        if h.sep < geom.radius[v.sv] + geom.radius[v.sp]:
+            k = wp.atomic_add(hist.used, 2, 1)
+            hist.screened[k] = j
+            hist.screened_hit[k] = 2 * h.source + int(h.kind != KIND_FACE)
         else:
-            hist.screened[wp.atomic_add(hist.used, 2, 1)] = j
+            hist.slip[j] = wp.vec3d(F0, F0, F0)
         j += workers
 
 

@@ -31,8 +31,8 @@ def falling_pour(device, **options):
     return Simulator(model, state, reference_speed=3.0, use_graph=False, **options)
 
 
-def contact_forces(sim, margin=None):
-    """Force and torque of one contact pass from the current state and history, with the list the
+def after_contact_pass(sim, read, margin=None):
+    """read(), after one contact pass from the current state and history, with the list the
     pipeline holds (margin None) or made afresh with that margin; every array is put back after."""
     c = sim.collision
     saved = {k: a.numpy().copy() for k, a in sim.checkpoint_arrays().items()}
@@ -43,41 +43,55 @@ def contact_forces(sim, margin=None):
         c.list_margin = margin
         c.list_due.fill_(1)
     c.contact(sim.bodies, sim.law)
-    out = sim.state.f.numpy().copy(), sim.state.t.numpy().copy()
+    out = read()
     for k, a in sim.checkpoint_arrays().items():
         a.assign(saved[k])
     c.parity, c.list_margin = parity, kept_margin
     return out
 
 
+def contact_forces(sim, margin=None):
+    """Force and torque of one contact pass (after_contact_pass)."""
+    return after_contact_pass(sim, lambda: (sim.state.f.numpy().copy(), sim.state.t.numpy().copy()), margin)
+
+
 @wp.kernel
 def vertex_entry_touches(geom: ShapeGeometry, bodies: ck.Bodies, law: ck.ContactLaw, pairs: ck.PairList,
                          hist: ck.History, out: wp.array(dtype=wp.int32)):
-    """1 where listed vertex-family entry j touches now (its full sub-contact evaluation)."""
+    """Listed vertex-family entry j by its full sub-contact evaluation now: bit 0 it touches (a
+    force), bit 1 its overlap is positive."""
     j = wp.tid()
     if j < hist.used[0]:
-        out[j] = ck.vertex_feature(geom, ck.entry_pose(bodies, pairs, hist, j), hist.feature[j], law.blend).valid
+        g = ck.vertex_feature(geom, ck.entry_pose(bodies, pairs, hist, j), hist.feature[j], law.blend)
+        out[j] = g.valid + 2 * int(g.delta > wp.float64(0.0))
 
 
 def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
-    """The per-step screen (contact_candidates.screen_vertex_entries) passes every listed vertex
-    sub-contact that touches, by the full evaluation of every entry, at steps along the pour; and
-    it does drop entries (about half of a pile's list), so the check is not vacuous."""
+    """The per-step screen (contact_candidates.screen_vertex_entries) passes exactly the listed
+    vertex sub-contacts with a positive overlap, so every one that touches, by the full evaluation
+    of every entry at steps along the pour; and it does drop entries (about half of a pile's
+    list), so the check is not vacuous."""
     sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
     c = sim.collision
     dropped = touching = 0
-    for _ in range(4):
-        sim.run(int(0.08 / sim.dt))
-        h = c.hist[c.parity]  # the side the last step wrote
+
+    def screen_and_evaluation():
+        h = c.hist[c.parity]  # the side the pass wrote, at the pose it saw
         listed, screened = (int(u) for u in h.used.numpy()[[0, 2]])
-        touches = wp.zeros(h.v_cap, dtype=wp.int32, device=device)
-        wp.launch(vertex_entry_touches, listed, [sim.model.geometry, sim.bodies, sim.law, c.pairs, h, touches],
+        code = wp.zeros(h.v_cap, dtype=wp.int32, device=device)
+        wp.launch(vertex_entry_touches, listed, [sim.model.geometry, sim.bodies, sim.law, c.pairs, h, code],
                   device=device)
         passed = np.zeros(listed, dtype=bool)
         passed[h.screened.numpy()[:screened]] = True
-        touches = touches.numpy()[:listed].astype(bool)
+        return passed, code.numpy()[:listed]
+
+    for _ in range(4):
+        sim.run(int(0.08 / sim.dt))
+        passed, code = after_contact_pass(sim, screen_and_evaluation)
+        touches, overlaps = (code & 1).astype(bool), (code & 2).astype(bool)
         assert np.all(passed[touches]), f"{int((touches & ~passed).sum())} touching entries screened out"
-        dropped += listed - screened
+        np.testing.assert_array_equal(passed, overlaps)
+        dropped += int((~passed).sum())
         touching += int(touches.sum())
     assert touching > 100 and dropped > 100
 
