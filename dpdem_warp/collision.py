@@ -88,7 +88,6 @@ class CollisionPipeline:
             h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
             h.used = wp.zeros(3, dtype=wp.int32, device=dev)
             h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
-            h.screened_hit = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
             h.v_cap = v_cap
             return h
 

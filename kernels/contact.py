@@ -10,8 +10,8 @@ a sticking contact oscillates forever), capped by Coulomb ``μ F_n`` (δ_s resca
 When the sub-contact list is due (collision.CollisionPipeline): the cull (pair_cull) keeps the
 pairs that may touch and contact_candidates lists, per pair, the features that may touch (vertex
 sub-contacts and edge pairs, in two families), both within the list margin; every step the
-listed edge pairs are tested again exactly and the closest features of the listed vertices are
-searched, then one thread per feature that touches evaluates it (vertex_contact_forces,
+listed edge pairs are tested again exactly and the listed vertices screened against the face
+planes, then one thread per feature left evaluates it (vertex_contact_forces,
 edge_contact_forces) and adds its force and torque to both bodies with atomics. Spreading a
 pair's features over threads keeps the threads of a GPU warp on the same short path instead of
 one thread looping over every feature of its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
@@ -21,8 +21,8 @@ import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, VertexHit, bounding_reach, crossed_normal, edge_vs_edge,
-                           hit_of_source, plane_distance, vertex_vs_polyhedron)
+from .narrow_phase import (KIND_EDGE, KIND_FACE, bounding_reach, crossed_normal, edge_vs_edge, plane_distance,
+                           vertex_vs_polyhedron)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -104,8 +104,7 @@ class History:
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
     slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
     used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family (this step), screened
-    screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that touch (used[2] of them)
-    screened_hit: wp.array(dtype=wp.int32)  # per screened entry: its closest feature, 2 × source + edge region
+    screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 
@@ -218,6 +217,51 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         out.dw_ta = wp.cross(wp.quat_rotate(qb, a0) + xab, g0) + wp.cross(wp.quat_rotate(qb, a1) + xab, g1)
         out.dw_xb = g2 + g3
         out.dw_tb = wp.cross(wp.quat_rotate(qb, b0), g2) + wp.cross(wp.quat_rotate(qb, b1), g3)
+    return out
+
+
+@wp.func
+def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.quatd, t_vp: wp.vec3d,
+                       R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64) -> SubGeometry:
+    """Vertex kv of shape sv (the vertex body V) against the base polyhedron of shape sp (body P);
+    R_vp, t_vp map V's frame into P's, R_pv back. Returns n from V toward P (world), the weight
+    w = 1 − ramp(m/blend) from V's support margin m, and w's exact gradient, V in the A slots
+    (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
+    out = SubGeometry()
+    out.valid = 0
+    out.weight = F0
+    rv = geom.radius[sv]
+    rp = geom.radius[sp]
+    gap = rv + rp
+    vb = geom.vert[geom.vert_start[sv] + kv]
+    p = wp.quat_rotate(R_vp, vb) + t_vp
+    if wp.length(p) > bounding_reach(geom, sp, gap):
+        return out
+    h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap)  # past gap: no contact
+    out.delta = gap - h.sep
+    if out.delta <= F0:
+        return out
+    n_p = -h.normal
+    sm = support_margin(geom, sv, kv, wp.quat_rotate(R_pv, n_p))
+    out.weight = F1 - ramp(sm.value / blend)
+    out.rstar = rv
+    out.n = wp.quat_rotate(qp, n_p)
+    out.c = wp.quat_rotate(qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + xp
+    out.valid = int(out.weight > F0)
+    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
+    if slope > F0:
+        e = wp.vec3d(F0, F0, F0)
+        if h.kind == KIND_EDGE:
+            ev = geom.edge_v[geom.edge_start[sp] + h.feature]
+            v0 = geom.vert_start[sp]
+            e = wp.quat_rotate(qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
+        # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
+        mg = margin_gradient(h.kind, out.n, wp.quat_rotate(qv, sm.direction), e,
+                             wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(qv, vb), wp.quat_rotate(qp, h.point))
+        out.dw_xa = -slope * mg.xv
+        out.dw_ta = -slope * mg.tv
+        out.dw_xb = -slope * mg.xp
+        out.dw_tb = -slope * mg.tp
     return out
 
 
@@ -335,62 +379,11 @@ def vertex_point(geom: ShapeGeometry, v: VertexSide) -> wp.vec3d:
 
 
 @wp.func
-def vertex_hit(geom: ShapeGeometry, v: VertexSide, p: wp.vec3d) -> VertexHit:
-    """The closest feature of P to V's vertex p (P's frame), searched only as far as the gap: a
-    point past the bounding reach or past the gap outside a face plane gets sep > gap."""
-    gap = geom.radius[v.sv] + geom.radius[v.sp]
-    if wp.length(p) > bounding_reach(geom, v.sp, gap):
-        far = VertexHit()
-        far.sep = wp.float64(1.0e300)
-        return far
-    return vertex_vs_polyhedron(geom, v.sp, p, wp.float64(1.0e-9) * geom.bound[v.sp], gap)
-
-
-@wp.func
-def vertex_sub_contact(geom: ShapeGeometry, v: VertexSide, p: wp.vec3d, h: VertexHit, blend: wp.float64) -> SubGeometry:
-    """Vertex v.kv of shape v.sv (the vertex body V, at p in P's frame) against the base
-    polyhedron of shape v.sp (body P), h its closest feature there (vertex_hit). Returns n from V
-    toward P (world), the weight w = 1 − ramp(m/blend) from V's support margin m, and w's exact
-    gradient, V in the A slots (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
-    out = SubGeometry()
-    out.valid = 0
-    out.weight = F0
-    rv = geom.radius[v.sv]
-    rp = geom.radius[v.sp]
-    gap = rv + rp
-    out.delta = gap - h.sep
-    if out.delta <= F0:
-        return out
-    n_p = -h.normal
-    sm = support_margin(geom, v.sv, v.kv, wp.quat_rotate(v.R_pv, n_p))
-    out.weight = F1 - ramp(sm.value / blend)
-    out.rstar = rv
-    out.n = wp.quat_rotate(v.qp, n_p)
-    out.c = wp.quat_rotate(v.qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + v.xp
-    out.valid = int(out.weight > F0)
-    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
-    if slope > F0:
-        e = wp.vec3d(F0, F0, F0)
-        if h.kind == KIND_EDGE:
-            ev = geom.edge_v[geom.edge_start[v.sp] + h.feature]
-            v0 = geom.vert_start[v.sp]
-            e = wp.quat_rotate(v.qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
-        # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
-        vb = geom.vert[geom.vert_start[v.sv] + v.kv]
-        mg = margin_gradient(h.kind, out.n, wp.quat_rotate(v.qv, sm.direction), e,
-                             wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(v.qv, vb),
-                             wp.quat_rotate(v.qp, h.point))
-        out.dw_xa = -slope * mg.xv
-        out.dw_ta = -slope * mg.tv
-        out.dw_xb = -slope * mg.xp
-        out.dw_tb = -slope * mg.tp
-    return out
-
-
-@wp.func
-def oriented(out: SubGeometry, on_a: int) -> SubGeometry:
-    """A vertex sub-contact with V in the A slots, turned to the pair's order when V is B."""
-    if on_a == 0:
+def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
+    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A."""
+    v = vertex_side(geom, p, k)
+    out = vertex_sub_contact(geom, v.sv, v.sp, v.kv, v.R_vp, v.t_vp, v.R_pv, v.qv, v.qp, v.xp, blend)
+    if v.on_a == 0:
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
         dw_t = out.dw_ta
@@ -399,24 +392,6 @@ def oriented(out: SubGeometry, on_a: int) -> SubGeometry:
         out.dw_xb = dw_x
         out.dw_tb = dw_t
     return out
-
-
-@wp.func
-def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
-    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A."""
-    v = vertex_side(geom, p, k)
-    q = vertex_point(geom, v)
-    return oriented(vertex_sub_contact(geom, v, q, vertex_hit(geom, v, q), blend), v.on_a)
-
-
-@wp.func
-def screened_vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, code: int, blend: wp.float64) -> SubGeometry:
-    """vertex_feature, its closest feature given by the screen's code (screen_vertex_entries:
-    2 × source + 1 for the edge region)."""
-    v = vertex_side(geom, p, k)
-    q = vertex_point(geom, v)
-    h = hit_of_source(geom, v.sp, q, code % 2 == 0, code / 2)
-    return oriented(vertex_sub_contact(geom, v, q, h, blend), v.on_a)
 
 
 @wp.func
@@ -595,7 +570,7 @@ def entry_force_kernel(vertex: bool):
                 e = hist_out.screened[j]
             p = entry_pose(bodies, pairs, hist_out, e)
             if wp.static(vertex):
-                g = screened_vertex_feature(geom, p, hist_out.feature[e], hist_out.screened_hit[j], law.blend)
+                g = vertex_feature(geom, p, hist_out.feature[e], law.blend)
             else:
                 g = edge_feature(geom, p, hist_out.feature[e], law.blend)
             add_entry_force(bodies, law, p, g, hist_in, hist_out, e)

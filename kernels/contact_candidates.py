@@ -18,14 +18,14 @@ list_sub_contacts runs only when the list is made (collision.CollisionPipeline.l
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
 other side of the history buffer. Every step runs clear_pair_sums, the three edge-pair passes
 on the kept items (the edge-pair tests are not distance tests, so they are not widened) and
-screen_vertex_entries, the closest-feature search of the listed vertex sub-contacts, which
-passes on those that touch."""
+screen_vertex_entries, which passes on the listed vertex sub-contacts within the gap of every
+face plane."""
 import warp as wp
 
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
-                      pair_pose, vertex_hit, vertex_point, vertex_side)
+                      pair_pose, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import KIND_FACE, OUTSIDE_BITS, EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .narrow_phase import OUTSIDE_BITS, EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -389,23 +389,20 @@ def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: 
 
 @wp.kernel
 def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, hist: History, workers: int):
-    """Every step, the closest-feature search of the listed vertex sub-contacts (contact.vertex_hit):
-    the entries whose vertex is within the gap of the other body go to hist.screened with their
-    feature (hist.screened_hit); the rest do not touch and get a zero spring. The force kernel then
-    runs on the touching entries alone (about half of a dense pile's list) from their feature,
-    without the search's loops: its GPU warps neither carry threads that exit at once nor
-    diverge over the search."""
+    """Every step: the vertex-family entries whose vertex is within the gap of the other body's
+    bounding reach and of every one of its face planes (the first exits of
+    contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
+    The force kernel then runs on the screened entries alone (about half of a dense pile's), so
+    its GPU warps carry few threads that exit at once."""
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
         q = vertex_point(geom, v)
-        h = vertex_hit(geom, v, q)
-        if h.sep < geom.radius[v.sv] + geom.radius[v.sp]:
-            k = wp.atomic_add(hist.used, 2, 1)
-            hist.screened[k] = j
-            hist.screened_hit[k] = 2 * h.source + int(h.kind != KIND_FACE)
-        else:
+        gap = geom.radius[v.sv] + geom.radius[v.sp]
+        if wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap):
             hist.slip[j] = wp.vec3d(F0, F0, F0)
+        else:
+            hist.screened[wp.atomic_add(hist.used, 2, 1)] = j
         j += workers
 
 

@@ -31,54 +31,6 @@ class VertexHit:
     point: wp.vec3d  # closest point on the surface of P [m]
     kind: int  # KIND_FACE | KIND_EDGE | KIND_VERTEX
     feature: int  # local index of that face, edge or vertex
-    source: int  # the face (kind face) or the edge whose closest point it is (kinds edge, vertex)
-
-
-@wp.func
-def face_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, f: int) -> VertexHit:
-    """p against the plane of face f: sep = its plane distance, point = its projection."""
-    hit = VertexHit()
-    n = g.face_normal[g.face_start[shape] + f]
-    hit.sep = wp.dot(n, p) - g.face_offset[g.face_start[shape] + f]
-    hit.normal = n
-    hit.point = p - hit.sep * n
-    hit.kind = KIND_FACE
-    hit.feature = f
-    hit.source = f
-    return hit
-
-
-@wp.func
-def edge_region_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, e: int) -> VertexHit:
-    """p against edge e: its closest point there, kind vertex when that is an end of e."""
-    hit = VertexHit()
-    ev = g.edge_v[g.edge_start[shape] + e]
-    v0 = g.vert_start[shape]
-    a = g.vert[v0 + ev[0]]
-    b = g.vert[v0 + ev[1]]
-    t = closest_on_segment(p, a, b)
-    q = a + t * (b - a)
-    hit.sep = wp.length(p - q)
-    hit.normal = (p - q) / wp.max(hit.sep, wp.float64(1.0e-300))
-    hit.point = q
-    hit.kind = KIND_EDGE
-    hit.feature = e
-    hit.source = e
-    if t <= F0:
-        hit.kind = KIND_VERTEX
-        hit.feature = ev[0]
-    if t >= F1:
-        hit.kind = KIND_VERTEX
-        hit.feature = ev[1]
-    return hit
-
-
-@wp.func
-def hit_of_source(g: ShapeGeometry, shape: int, p: wp.vec3d, face_region: bool, source: int) -> VertexHit:
-    """The hit vertex_vs_polyhedron returns for p, from its region and source alone."""
-    if face_region:
-        return face_hit(g, shape, p, source)
-    return edge_region_hit(g, shape, p, source)
 
 
 @wp.func
@@ -86,6 +38,7 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     """Closest feature of shape's base polyhedron to point p (shape's body frame). A point more
     than cutoff outside a face plane returns at once with that plane distance as sep (a lower
     bound of its distance: a caller that needs no more than "farther than cutoff")."""
+    hit = VertexHit()
     f0 = g.face_start[shape]
     nf = g.face_count[shape]
     best_s = wp.float64(-1.0e300)
@@ -95,7 +48,12 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     for f in range(nf):
         s = wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f]
         if s > cutoff:
-            return face_hit(g, shape, p, f)
+            hit.sep = s
+            hit.normal = g.face_normal[f0 + f]
+            hit.point = p - s * hit.normal
+            hit.kind = KIND_FACE
+            hit.feature = f
+            return hit
         if s > best_s:
             best_s = s
             best_f = f
@@ -104,24 +62,53 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
                 face_s = s
                 found_face = f
     if best_s <= F0:
-        return face_hit(g, shape, p, best_f)  # inside P: push out through the least-penetrated face
+        # inside P: push out through the least-penetrated face
+        n = g.face_normal[f0 + best_f]
+        hit.sep = best_s
+        hit.normal = n
+        hit.point = p - best_s * n
+        hit.kind = KIND_FACE
+        hit.feature = best_f
+        return hit
     if found_face >= 0:
-        return face_hit(g, shape, p, found_face)
+        n = g.face_normal[f0 + found_face]
+        hit.sep = face_s
+        hit.normal = n
+        hit.point = p - face_s * n
+        hit.kind = KIND_FACE
+        hit.feature = found_face
+        return hit
     # outside every face prism: the closest point is on an edge or at a vertex
     e0 = g.edge_start[shape]
     v0 = g.vert_start[shape]
     best_d = wp.float64(1.0e300)
+    best_q = p
+    best_t = F0
     best_e = int(0)
     for e in range(g.edge_count[shape]):
         ev = g.edge_v[e0 + e]
         a = g.vert[v0 + ev[0]]
         b = g.vert[v0 + ev[1]]
         t = closest_on_segment(p, a, b)
-        d = wp.length(p - (a + t * (b - a)))
+        q = a + t * (b - a)
+        d = wp.length(p - q)
         if d < best_d:
             best_d = d
+            best_q = q
+            best_t = t
             best_e = e
-    return edge_region_hit(g, shape, p, best_e)
+    hit.sep = best_d
+    hit.normal = (p - best_q) / wp.max(best_d, wp.float64(1.0e-300))
+    hit.point = best_q
+    hit.kind = KIND_EDGE
+    hit.feature = best_e
+    if best_t <= F0 or best_t >= F1:
+        hit.kind = KIND_VERTEX
+        ev = g.edge_v[e0 + best_e]
+        hit.feature = ev[0]
+        if best_t >= F1:
+            hit.feature = ev[1]
+    return hit
 
 
 @wp.struct

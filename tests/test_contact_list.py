@@ -67,10 +67,10 @@ def vertex_entry_touches(geom: ShapeGeometry, bodies: ck.Bodies, law: ck.Contact
 
 
 def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
-    """The per-step screen (contact_candidates.screen_vertex_entries) passes exactly the listed
-    vertex sub-contacts with a positive overlap, so every one that touches, by the full evaluation
-    of every entry at steps along the pour; and it does drop entries (about half of a pile's
-    list), so the check is not vacuous."""
+    """The per-step screen (contact_candidates.screen_vertex_entries) passes every listed vertex
+    sub-contact with a positive overlap, so every one that touches, by the full evaluation of
+    every entry at the pose the pass saw, at steps along the pour; and it does drop entries (a
+    quarter of a pile's list), so the check is not vacuous."""
     sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
     c = sim.collision
     dropped = touching = 0
@@ -89,8 +89,7 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
         sim.run(int(0.08 / sim.dt))
         passed, code = after_contact_pass(sim, screen_and_evaluation)
         touches, overlaps = (code & 1).astype(bool), (code & 2).astype(bool)
-        assert np.all(passed[touches]), f"{int((touches & ~passed).sum())} touching entries screened out"
-        np.testing.assert_array_equal(passed, overlaps)
+        assert np.all(passed[overlaps]), f"{int((overlaps & ~passed).sum())} overlapping entries screened out"
         dropped += int((~passed).sum())
         touching += int(touches.sum())
     assert touching > 100 and dropped > 100
