@@ -446,8 +446,12 @@ def spring_energy(law: ContactLaw, mp: int, g: SubGeometry, slip: wp.vec3d) -> w
 
 
 @wp.func
-def find_slip(h: History, start: int, count: int, feature: int) -> wp.vec3d:
-    """Previous-step δ_s of this feature among a pair's entries (zero if it was not listed)."""
+def find_slip(h: History, start: int, count: int, feature: int, hint: int) -> wp.vec3d:
+    """Previous-step δ_s of this feature among a pair's entries (zero if it was not listed),
+    looked up first at entry hint (the same entry, in both sides of a kept vertex list)."""
+    if hint >= start and hint < start + count:
+        if h.feature[hint] == feature:
+            return h.slip[hint]
     for m in range(count):
         if h.feature[start + m] == feature:
             return h.slip[start + m]
@@ -534,7 +538,7 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     ra = c - p.xa
     rb = c - p.xb
     v_rel = (bodies.v[p.b] + wp.cross(bodies.w[p.b], rb)) - (bodies.v[p.a] + wp.cross(bodies.w[p.a], ra))
-    slip_old = find_slip(hist_in, start, count, hist_out.feature[e])
+    slip_old = find_slip(hist_in, start, count, hist_out.feature[e], e)
     sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, slip_old)
     f = sf.f_visc + sf.f_el * g.n
     phi = TWO_FIFTHS * sf.f_el * g.delta / g.weight  # unweighted Hertz energy 2/5 k_n δ^2.5

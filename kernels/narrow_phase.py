@@ -45,8 +45,11 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     best_f = int(0)
     found_face = int(-1)
     face_s = wp.float64(1.0e300)
+    facing = wp.uint64(0)  # faces f < 64 with p outside their plane (unused past 64 faces)
     for f in range(nf):
         s = wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f]
+        if s > F0 and f < 64:
+            facing = facing | (wp.uint64(1) << wp.uint64(f))
         if s > cutoff:
             hit.sep = s
             hit.normal = g.face_normal[f0 + f]
@@ -78,7 +81,8 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
         hit.kind = KIND_FACE
         hit.feature = found_face
         return hit
-    # outside every face prism: the closest point is on an edge or at a vertex
+    # outside every face prism: the closest point is on an edge or at a vertex, of a face whose
+    # plane p is outside (p − q lies in the normal cone at q: some face there has n·(p − q) > 0)
     e0 = g.edge_start[shape]
     v0 = g.vert_start[shape]
     best_d = wp.float64(1.0e300)
@@ -86,6 +90,10 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     best_t = F0
     best_e = int(0)
     for e in range(g.edge_count[shape]):
+        if nf <= 64:
+            ef = g.edge_f[e0 + e]
+            if (((facing >> wp.uint64(ef[0])) | (facing >> wp.uint64(ef[1]))) & wp.uint64(1)) == wp.uint64(0):
+                continue
         ev = g.edge_v[e0 + e]
         a = g.vert[v0 + ev[0]]
         b = g.vert[v0 + ev[1]]
