@@ -41,6 +41,16 @@ def vertex_edge_bits(s: ConvexShape) -> np.ndarray:
     return out
 
 
+def face_bits(edge_faces: np.ndarray) -> np.ndarray:
+    """Per edge: bit f set for each of its two faces f < 64."""
+    f = np.asarray(edge_faces, dtype=np.uint64)
+    bits = np.zeros(len(f), dtype=np.uint64)
+    for col in (0, 1):
+        small = f[:, col] < 64
+        bits[small] |= np.uint64(1) << f[small, col]
+    return bits
+
+
 def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     """Pack host shapes into the device ShapeGeometry struct-of-arrays."""
     g = ShapeGeometry()
@@ -93,6 +103,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     g.face_edge_offset = arr(np.concatenate(feo), wp.float64)
     g.edge_v = arr(np.concatenate(ev).astype(np.int32), wp.vec2i)
     g.edge_f = arr(np.concatenate(ef).astype(np.int32), wp.vec2i)
+    g.edge_face_bits = arr(np.concatenate([face_bits(f) for f in ef]), wp.uint64)
     g.vert_edges = arr(np.concatenate(ve), wp.uint64)
     g.vert_dir_start = arr(vds[:-1], wp.int32)
     g.vert_dir = arr(np.concatenate(vd), wp.vec3d)

@@ -25,7 +25,7 @@ import warp as wp
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
                       pair_pose, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, closest_on_segment
-from .narrow_phase import OUTSIDE_BITS, EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -54,21 +54,29 @@ def has_bit(bits: wp.uint64, e: int) -> bool:
 
 
 @wp.func
-def vertex_free(out: wp.uint64, k: int) -> bool:
-    """Vertex k is a candidate: no outside bit (vertices past OUTSIDE_BITS have none)."""
-    if k >= OUTSIDE_BITS:
-        return True
-    return not has_bit(out, k)
+def free_count(n: int, out: wp.uint64) -> int:
+    """Candidates among n vertices with outside bits out (vertices past OUTSIDE_BITS have none)."""
+    c = int(0)
+    bit = wp.uint64(1)
+    for k in range(n):
+        if (out & bit) == wp.uint64(0):
+            c += 1
+        bit = bit << wp.uint64(1)
+    return c
 
 
 @wp.func
-def free_count(n: int, out: wp.uint64) -> int:
-    """Candidates among n vertices with outside bits out."""
-    c = int(0)
+def write_free(hist: History, slot: int, out: wp.uint64, n: int, k0: int, e: int, end: int) -> int:
+    """Vertices k < n without an outside bit in out as entries (slot, k0 + k) from entry e on (up
+    to end); returns the next entry."""
+    bit = wp.uint64(1)
+    m = e
     for k in range(n):
-        if vertex_free(out, k):
-            c += 1
-    return c
+        if (out & bit) == wp.uint64(0) and m < end:
+            write_entry(hist, m, slot, k0 + k)
+            m += 1
+        bit = bit << wp.uint64(1)
+    return m
 
 
 @wp.func
@@ -130,32 +138,27 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
     reach_a = bounding_reach(geom, sa, gap)
     reach_b = bounding_reach(geom, sb, gap)
     bits_b = wp.uint64(0)  # B's candidate edges: not wholly outside a plane of A, within A's reach
+    bit = wp.uint64(1)  # of edge eb (bits are walked with a running mask, see bit_pairs)
     for eb in range(wp.min(geom.edge_count[sb], EDGE_BITS)):
-        if not has_bit(ob.edges, eb) and edge_in_reach(geom, sb, eb, p.fr.t_ab, reach_a):
-            bits_b = bits_b | (wp.uint64(1) << wp.uint64(eb))
+        if (ob.edges & bit) == wp.uint64(0) and edge_in_reach(geom, sb, eb, p.fr.t_ab, reach_a):
+            bits_b = bits_b | bit
+        bit = bit << wp.uint64(1)
     work.near_b[slot] = bits_b
     bits_a = wp.uint64(0)
     n_a = int(0)
     if bits_b != wp.uint64(0) or geom.edge_count[sb] > EDGE_BITS:  # else no edge pair: no items
+        bit = wp.uint64(1)  # of edge ea (zero past EDGE_BITS = 64)
         for ea in range(nea):
             if edge_in_reach(geom, sa, ea, p.fr.t_ba, reach_b):
                 n_a += 1
-                if ea < EDGE_BITS:
-                    bits_a = bits_a | (wp.uint64(1) << wp.uint64(ea))
+                bits_a = bits_a | bit
+            bit = bit << wp.uint64(1)
 
     v = reserve(hist, 0, free_count(nva, out_a) + free_count(nvb, out_b), hist.v_cap, errors)
     hist.v_start[slot] = v[0]
     hist.v_count[slot] = v[1]
-    m = int(0)
-    for k in range(nva + nvb):
-        free = bool(False)
-        if k < nva:
-            free = vertex_free(out_a, k)
-        else:
-            free = vertex_free(out_b, k - nva)
-        if free and m < v[1]:
-            write_entry(hist, v[0] + m, slot, k)
-            m += 1
+    end = v[0] + v[1]
+    write_free(hist, slot, out_b, nvb, nva, write_free(hist, slot, out_a, nva, 0, v[0], end), end)
 
     if n_a == 0:
         return
@@ -260,24 +263,28 @@ def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, neb: int) ->
     """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge
     (edge_pair_may_touch), in two passes: edge_vs_edge over the candidates, then planes_allow over
     those that pass, the k-th of each thread together, so that the face loops of a GPU warp's
-    threads run in step (one pass took a face loop at every edge where any thread passed)."""
+    threads run in step (one pass took a face loop at every edge where any thread passed). Bits
+    are walked with a running mask: a shift by a loop index cost ~18 ns on the CPU backend."""
     crossing = wp.uint64(0)
+    mask = wp.uint64(1)
     for eb in range(wp.min(neb, EDGE_BITS)):
-        if (near_b >> wp.uint64(eb)) == wp.uint64(0):
+        if near_b < mask:  # no candidate left at eb or above
             break
-        if has_bit(near_b, eb):
+        if (near_b & mask) != wp.uint64(0):
             if b_edge_hit(geom, it, eb).valid != 0:
-                crossing = crossing | (wp.uint64(1) << wp.uint64(eb))
+                crossing = crossing | mask
+        mask = mask << wp.uint64(1)
     passed = wp.uint64(0)
     rest = crossing
+    mask = wp.uint64(1)
     eb = int(0)
     while rest != wp.uint64(0):
-        while not has_bit(rest, eb):
+        while (rest & mask) == wp.uint64(0):
+            mask = mask << wp.uint64(1)
             eb += 1
         if planes_allow(geom, it, b_edge_hit(geom, it, eb)):
-            passed = passed | (wp.uint64(1) << wp.uint64(eb))
-        rest = rest & ~(wp.uint64(1) << wp.uint64(eb))
-        eb += 1
+            passed = passed | mask
+        rest = rest & ~mask
     return passed
 
 
@@ -295,13 +302,15 @@ def bit_count(bits: wp.uint64) -> int:
 def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: int, k0: int, neb: int) -> int:
     """Write the pairs of the passed bits from entry e on (up to end); returns the next entry."""
     out = e
+    bit = wp.uint64(1)
     for eb in range(wp.min(neb, EDGE_BITS)):
-        if (passed >> wp.uint64(eb)) == wp.uint64(0):
+        if passed < bit:
             break
-        if has_bit(passed, eb):
+        if (passed & bit) != wp.uint64(0):
             if out < end:
                 write_entry(hist, out, slot, k0 + eb)
             out += 1
+        bit = bit << wp.uint64(1)
     return out
 
 

@@ -36,6 +36,7 @@ class ShapeGeometry:
     face_edge_offset: wp.array(dtype=wp.float64)  # per face_vidx slot: that normal · vertex k [m]
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
+    edge_face_bits: wp.array(dtype=wp.uint64)  # per edge: bits of its two faces (faces < 64)
     vert_edges: wp.array(dtype=wp.uint64)  # per vertex: bit e set for the edges e < 64 ending at it
     vert_dir_start: wp.array(dtype=wp.int32)  # per shape: into vert_dir
     vert_dir: wp.array(dtype=wp.vec3d)  # [vert_dir_start + v V + u]: unit(vertex u - vertex v), zero for u = v

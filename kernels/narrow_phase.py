@@ -46,10 +46,12 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     found_face = int(-1)
     face_s = wp.float64(1.0e300)
     facing = wp.uint64(0)  # faces f < 64 with p outside their plane (unused past 64 faces)
+    bit = wp.uint64(1)  # of face f (zero past 64)
     for f in range(nf):
         s = wp.dot(g.face_normal[f0 + f], p) - g.face_offset[f0 + f]
-        if s > F0 and f < 64:
-            facing = facing | (wp.uint64(1) << wp.uint64(f))
+        if s > F0:
+            facing = facing | bit
+        bit = bit << wp.uint64(1)
         if s > cutoff:
             hit.sep = s
             hit.normal = g.face_normal[f0 + f]
@@ -90,10 +92,8 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     best_t = F0
     best_e = int(0)
     for e in range(g.edge_count[shape]):
-        if nf <= 64:
-            ef = g.edge_f[e0 + e]
-            if (((facing >> wp.uint64(ef[0])) | (facing >> wp.uint64(ef[1]))) & wp.uint64(1)) == wp.uint64(0):
-                continue
+        if nf <= 64 and (facing & g.edge_face_bits[e0 + e]) == wp.uint64(0):
+            continue
         ev = g.edge_v[e0 + e]
         a = g.vert[v0 + ev[0]]
         b = g.vert[v0 + ev[1]]
@@ -200,9 +200,11 @@ def out_of_reach(g: ShapeGeometry, sv: int, sp: int, R_pv: wp.quatd, t_vp: wp.ve
     v0 = g.vert_start[sv]
     c = -wp.quat_rotate(R_pv, t_vp)  # sp's centre in sv's frame
     reach = bounding_reach(g, sp, gap)
+    bit = wp.uint64(1)
     for k in range(wp.min(g.vert_count[sv], OUTSIDE_BITS)):
         if wp.length(g.vert[v0 + k] - c) > reach:
-            out = out | (wp.uint64(1) << wp.uint64(k))
+            out = out | bit
+        bit = bit << wp.uint64(1)
     return out
 
 
@@ -217,9 +219,11 @@ def beyond_face_plane(g: ShapeGeometry, sv: int, sp: int, f: int, R_pv: wp.quatd
     n_v = wp.quat_rotate(R_pv, n)
     v0 = g.vert_start[sv]
     out = wp.uint64(0)
+    bit = wp.uint64(1)
     for k in range(wp.min(g.vert_count[sv], OUTSIDE_BITS)):
         if wp.dot(n_v, g.vert[v0 + k]) > d:
-            out = out | (wp.uint64(1) << wp.uint64(k))
+            out = out | bit
+        bit = bit << wp.uint64(1)
     return out
 
 
@@ -256,12 +260,11 @@ def outside_sets(g: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.ve
         if beyond != wp.uint64(0):
             out.verts = out.verts | beyond
             kept = wp.uint64(0)  # edges with an end inside the plane (or past the bits)
+            bit = wp.uint64(1)  # of vertex k (a vertex past the bits has none: inside)
             for k in range(g.vert_count[sv]):
-                inside = k >= OUTSIDE_BITS
-                if not inside:
-                    inside = ((beyond >> wp.uint64(k)) & wp.uint64(1)) == wp.uint64(0)
-                if inside:
+                if (beyond & bit) == wp.uint64(0):
                     kept = kept | g.vert_edges[v0 + k]
+                bit = bit << wp.uint64(1)
             out.edges = out.edges | ~kept
     return out
 
