@@ -14,8 +14,9 @@ listed edge pairs are tested again exactly and the listed vertices screened agai
 planes, then one thread per feature left evaluates it (vertex_contact_forces,
 edge_contact_forces) and adds its force and torque to both bodies with atomics. Spreading a
 pair's features over threads keeps the threads of a GPU warp on the same short path instead of
-one thread looping over every feature of its pair. The list doubles as the tangential history: each entry keeps its spring δ_s, and the
-next step looks it up by feature in the previous step's list (``hist_in``).
+one thread looping over every feature of its pair. The list doubles as the tangential history:
+each entry keeps its spring δ_s, and the next step looks it up by feature in the previous step's
+list (``hist_in``).
 """
 import warp as wp
 
@@ -103,7 +104,7 @@ class History:
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
     slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
-    used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family (this step), screened
+    used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family, screened
     screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
@@ -552,10 +553,10 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
 
 def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
-    entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th entry: a fixed
-    launch whatever the count (capturable), one thread on CPU (a CPU launch copies the struct
-    arguments per thread, ~70 ns). Only that family's path is compiled in (the edge path needs
-    far more registers: 246, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
+    entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
+    entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
+    the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
+    path needs far more registers: 238, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
     at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on the H100,
     1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)."""
 

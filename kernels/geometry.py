@@ -32,8 +32,10 @@ class ShapeGeometry:
     face_vstart: wp.array(dtype=wp.int32)  # into face_vidx
     face_vcount: wp.array(dtype=wp.int32)
     face_vidx: wp.array(dtype=wp.int32)  # local vertex indices, counter-clockwise seen from outside
-    face_edge_normal: wp.array(dtype=wp.vec3d)  # per face_vidx slot k: unit inward normal of the face's edge k -> k+1, in its plane
-    face_edge_offset: wp.array(dtype=wp.float64)  # per face_vidx slot: that normal · vertex k [m]
+    # per face_vidx slot k: unit inward normal of the face's edge k -> k+1, in the face's plane,
+    # and that normal · vertex k [m]
+    face_edge_normal: wp.array(dtype=wp.vec3d)
+    face_edge_offset: wp.array(dtype=wp.float64)
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
     edge_face_bits: wp.array(dtype=wp.uint64)  # per edge: bits of its two faces (faces < 64)
