@@ -346,7 +346,9 @@ class VertexSide:
 
 @wp.func
 def vertex_side(geom: ShapeGeometry, p: PairPose, k: int) -> VertexSide:
-    """Vertex k of A against P_B (k < V_A), or vertex k - V_A of B against P_A."""
+    """Vertex k of A against P_B (k < V_A), or vertex k - V_A of B against P_A. The two branches
+    mirror each other field by field; a constructor called from both, or wp.where per field,
+    gave the vertex kernel 104 and 96 B of stack against 80 B (ptxas, sm_90)."""
     out = VertexSide()
     nva = geom.vert_count[p.sa]
     out.on_a = int(k < nva)
@@ -556,9 +558,10 @@ def entry_force_kernel(vertex: bool):
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
     entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
     the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
-    path needs far more registers: 238, sm_90). Register cap on the vertex kernel: 146 -> 128 (ptxas, sm_90,
-    at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured on the H100,
-    1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not capped)."""
+    path needs far more registers: 238, sm_90). Register cap on the vertex kernel: 146 -> 128
+    (ptxas, sm_90, at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured
+    on the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not
+    capped)."""
 
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces",
                cuda_max_registers=128 if vertex else None)

@@ -401,8 +401,9 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     """Every step: the vertex-family entries whose vertex is within the gap of the other body's
     bounding reach and of every one of its face planes (the first exits of
     contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
-    The force kernel then runs on the screened entries alone (about half of a dense pile's), so
-    its GPU warps carry few threads that exit at once."""
+    The force kernel then runs on the screened entries alone (the screen drops a quarter of a
+    dense pile's list, half of a bonded sheet's), so its GPU warps carry few threads that exit at
+    once."""
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
