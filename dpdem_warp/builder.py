@@ -51,12 +51,24 @@ def face_bits(edge_faces: np.ndarray) -> np.ndarray:
     return bits
 
 
+def edge_face_slots(s: ConvexShape) -> np.ndarray:
+    """Per edge of s, for each of its two faces: the position k in that face's vertex loop of the
+    face edge k -> k+1 that is this edge (int32, shape (E, 2))."""
+    out = np.zeros((len(s.edges), 2), dtype=np.int32)
+    for e, (ends, faces) in enumerate(zip(s.edges, s.edge_faces)):
+        for col, f in enumerate(faces):
+            loop = list(s.faces[f])
+            nxt = loop[1:] + loop[:1]
+            out[e, col] = next(k for k, (u, v) in enumerate(zip(loop, nxt)) if {u, v} == set(int(x) for x in ends))
+    return out
+
+
 def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     """Pack host shapes into the device ShapeGeometry struct-of-arrays."""
     g = ShapeGeometry()
     vs, fs, es = [0], [0], [0]
     verts, fn, fd, fvs, fvc, fvi, ev, ef, ve, cen, half = [], [], [], [], [], [], [], [], [], [], []
-    fen, feo, vds, vd = [], [], [0], []
+    fen, feo, vds, vd, efs = [], [], [0], [], []
     for s in shapes:
         verts.append(s.vertices)
         fn.append(s.face_normals)
@@ -77,6 +89,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
         vds.append(vds[-1] + len(s.vertices) ** 2)
         ev.append(s.edges)
         ef.append(s.edge_faces)
+        efs.append(edge_face_slots(s))
         ve.append(vertex_edge_bits(s))
         lo, hi = s.vertices.min(axis=0), s.vertices.max(axis=0)
         cen.append(0.5 * (lo + hi))
@@ -104,6 +117,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     g.edge_v = arr(np.concatenate(ev).astype(np.int32), wp.vec2i)
     g.edge_f = arr(np.concatenate(ef).astype(np.int32), wp.vec2i)
     g.edge_face_bits = arr(np.concatenate([face_bits(f) for f in ef]), wp.uint64)
+    g.edge_face_slot = arr(np.concatenate(efs), wp.vec2i)
     g.vert_edges = arr(np.concatenate(ve), wp.uint64)
     g.vert_dir_start = arr(vds[:-1], wp.int32)
     g.vert_dir = arr(np.concatenate(vd), wp.vec3d)

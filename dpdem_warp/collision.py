@@ -88,6 +88,7 @@ class CollisionPipeline:
             h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
             h.used = wp.zeros(3, dtype=wp.int32, device=dev)
             h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
+            h.hint = wp.full(size, -1, dtype=wp.int32, device=dev)
             h.v_cap = v_cap
             return h
 
@@ -273,8 +274,8 @@ class CollisionPipeline:
         cap = self.hist[0].slot.shape[0]
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
-        # slip; per vertex-family entry its screened index), the carry scratch, the two slot lists,
+        # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
         # the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
         # B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 32 + self.hist[0].v_cap * 4)
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
                    + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

@@ -22,8 +22,8 @@ import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, bounding_reach, crossed_normal, edge_vs_edge, plane_distance,
-                           vertex_vs_polyhedron)
+from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
+                           plane_distance, vertex_vs_polyhedron_hinted)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -104,6 +104,7 @@ class History:
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
     slip: wp.array(dtype=wp.vec3d)  # per entry: tangential spring displacement δ_s, world frame [m]
+    hint: wp.array(dtype=wp.int32)  # per entry: SubGeometry.hint this step (a guess for the next)
     used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family, screened
     screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
     v_cap: int  # entries of the vertex family (the edge family has the rest)
@@ -145,12 +146,13 @@ class SubGeometry:
     dw_ta: wp.vec3d  # ∂w/∂θ_A, θ a small rotation vector (world) [1/rad]
     dw_xb: wp.vec3d  # ∂w/∂x_B [1/m]
     dw_tb: wp.vec3d  # ∂w/∂θ_B [1/rad]
+    hint: int  # the closest feature found on the polyhedron searched (narrow_phase.hint_of), for the next step
 
 
 @wp.func
 def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
                      R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
-                     blend: wp.float64) -> SubGeometry:
+                     blend: wp.float64, hint: int) -> SubGeometry:
     """Edge ea of A (ends a0, a1 given in B's frame) against edge eb of B, by the crossing point on
     B's edge measured against P_A: its distance is continuous whether A's closest feature is edge
     a itself or one of a's two faces (an edge lying over a face and crossing its boundary), so no
@@ -158,10 +160,12 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     that have passed through each other take their common normal (crossed_normal), and an edge b
     inside P_A whose faces look away from A along the normal (a back edge pushed in) gives no
     sub-contact. The end weight depends on the four segment ends alone; its gradient over them
-    (edge_weight_gradient, analytic) is chained to the rigid motions of A and B."""
+    (edge_weight_gradient, analytic) is chained to the rigid motions of A and B. hint: a guess of
+    the crossing point's closest feature on P_A (see vertex_sub_contact)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
+    out.hint = hint
     ra = geom.radius[sa]
     rb = geom.radius[sb]
     gap = ra + rb
@@ -174,7 +178,8 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         return out
     efa = geom.edge_f[geom.edge_start[sa] + ea]
     p = wp.quat_rotate(R_ba, eh.pb) + t_ba
-    h = vertex_vs_polyhedron(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa], wp.float64(1.0e300))
+    h = vertex_vs_polyhedron_hinted(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa], wp.float64(1.0e300), hint)
+    out.hint = hint_of(h)
     near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
         h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
     if not near_a:
@@ -223,14 +228,17 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
 
 @wp.func
 def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.quatd, t_vp: wp.vec3d,
-                       R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64) -> SubGeometry:
+                       R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64,
+                       hint: int) -> SubGeometry:
     """Vertex kv of shape sv (the vertex body V) against the base polyhedron of shape sp (body P);
-    R_vp, t_vp map V's frame into P's, R_pv back. Returns n from V toward P (world), the weight
-    w = 1 − ramp(m/blend) from V's support margin m, and w's exact gradient, V in the A slots
-    (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
+    R_vp, t_vp map V's frame into P's, R_pv back; hint: a guess of the closest feature on P (last
+    step's, or NO_HINT), which saves the search when right (vertex_vs_polyhedron_hinted). Returns n
+    from V toward P (world), the weight w = 1 − ramp(m/blend) from V's support margin m, and w's
+    exact gradient, V in the A slots (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
+    out.hint = hint
     rv = geom.radius[sv]
     rp = geom.radius[sp]
     gap = rv + rp
@@ -238,7 +246,8 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     p = wp.quat_rotate(R_vp, vb) + t_vp
     if wp.length(p) > bounding_reach(geom, sp, gap):
         return out
-    h = vertex_vs_polyhedron(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap)  # past gap: no contact
+    h = vertex_vs_polyhedron_hinted(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap, hint)  # past gap: no contact
+    out.hint = hint_of(h)
     out.delta = gap - h.sep
     if out.delta <= F0:
         return out
@@ -382,10 +391,11 @@ def vertex_point(geom: ShapeGeometry, v: VertexSide) -> wp.vec3d:
 
 
 @wp.func
-def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
-    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A."""
+def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64, hint: int) -> SubGeometry:
+    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A (hint:
+    see vertex_sub_contact)."""
     v = vertex_side(geom, p, k)
-    out = vertex_sub_contact(geom, v.sv, v.sp, v.kv, v.R_vp, v.t_vp, v.R_pv, v.qv, v.qp, v.xp, blend)
+    out = vertex_sub_contact(geom, v.sv, v.sp, v.kv, v.R_vp, v.t_vp, v.R_pv, v.qv, v.qp, v.xp, blend, hint)
     if v.on_a == 0:
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
@@ -398,8 +408,9 @@ def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) 
 
 
 @wp.func
-def edge_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) -> SubGeometry:
-    """Feature k >= V_A + V_B: edge pair (ea, eb) = divmod(k - V_A - V_B, E_B), by its crossing point."""
+def edge_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64, hint: int) -> SubGeometry:
+    """Feature k >= V_A + V_B: edge pair (ea, eb) = divmod(k - V_A - V_B, E_B), by its crossing
+    point (hint: see edge_sub_contact)."""
     sa = p.sa
     sb = p.sb
     neb = geom.edge_count[sb]
@@ -410,7 +421,7 @@ def edge_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64) ->
     va0 = geom.vert_start[sa]
     a0 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[0]]) + p.fr.t_ab
     a1 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[1]]) + p.fr.t_ab
-    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, p.fr.R_ba, p.fr.t_ba, p.xa, p.qa, p.xb, p.qb, blend)
+    return edge_sub_contact(geom, sa, sb, ea, eb, a0, a1, p.fr.R_ba, p.fr.t_ba, p.xa, p.qa, p.xb, p.qb, blend, hint)
 
 
 @wp.func
@@ -418,8 +429,8 @@ def feature_of_pose(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64)
     """Sub-contact k of the pair: k < V_A vertex k of A against P_B; k < V_A + V_B a vertex of B
     against P_A; else an edge pair (edge of A, edge of B)."""
     if k < geom.vert_count[p.sa] + geom.vert_count[p.sb]:
-        return vertex_feature(geom, p, k, blend)
-    return edge_feature(geom, p, k, blend)
+        return vertex_feature(geom, p, k, blend, NO_HINT)
+    return edge_feature(geom, p, k, blend, NO_HINT)
 
 
 @wp.func
@@ -449,16 +460,24 @@ def spring_energy(law: ContactLaw, mp: int, g: SubGeometry, slip: wp.vec3d) -> w
 
 
 @wp.func
-def find_slip(h: History, start: int, count: int, feature: int, hint: int) -> wp.vec3d:
-    """Previous-step δ_s of this feature among a pair's entries (zero if it was not listed),
-    looked up first at entry hint (the same entry, in both sides of a kept vertex list)."""
-    if hint >= start and hint < start + count:
-        if h.feature[hint] == feature:
-            return h.slip[hint]
+def previous_entry(hist_in: History, hist_out: History, e: int) -> int:
+    """Entry of last step's list (hist_in) with entry e's pair slot and feature, -1 if it was not
+    listed: looked up first at index e (the same entry, in both sides of a kept vertex list), then
+    among the slot's entries of e's family. It holds the spring δ_s and the feature hint."""
+    slot = hist_out.slot[e]
+    feature = hist_out.feature[e]
+    start = hist_in.v_start[slot]
+    count = hist_in.v_count[slot]
+    if e >= hist_out.v_cap:
+        start = hist_in.e_start[slot]
+        count = hist_in.e_count[slot]
+    if e >= start and e < start + count:
+        if hist_in.feature[e] == feature:
+            return e
     for m in range(count):
-        if h.feature[start + m] == feature:
-            return h.slip[start + m]
-    return wp.vec3d(F0, F0, F0)
+        if hist_in.feature[start + m] == feature:
+            return start + m
+    return -1
 
 
 @wp.func
@@ -520,28 +539,24 @@ def entry_pose(bodies: Bodies, pairs: PairList, hist: History, e: int) -> PairPo
 
 @wp.func
 def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History,
-                    hist_out: History, e: int):
+                    hist_out: History, e: int, prev: int):
     """Sub-contact g of pool entry e, if it touches: its force and torque on both bodies by atomics,
-    its spring δ_s into the entry (found last step among the pair's entries of the same family;
-    zero if it does not touch: the vertex family is kept over steps), its stiffness into the
-    pair's sum. The elastic part is −∇(w φ): w times the Hertz force plus φ times minus the
-    weight's gradient."""
+    its spring δ_s into the entry (from last step's entry prev, previous_entry; zero if it does not
+    touch: the vertex family is kept over steps), its stiffness into the pair's sum. The elastic
+    part is −∇(w φ): w times the Hertz force plus φ times minus the weight's gradient."""
     if g.valid == 0:
         hist_out.slip[e] = wp.vec3d(F0, F0, F0)
         return
     slot = hist_out.slot[e]
-    start = hist_in.v_start[slot]
-    count = hist_in.v_count[slot]
-    if e >= hist_out.v_cap:
-        start = hist_in.e_start[slot]
-        count = hist_in.e_count[slot]
     mp = material_pair(bodies, law, p)
     m_eff = wp.float64(1.0) / (bodies.inv_mass[p.a] + bodies.inv_mass[p.b])
     c = g.c
     ra = c - p.xa
     rb = c - p.xb
     v_rel = (bodies.v[p.b] + wp.cross(bodies.w[p.b], rb)) - (bodies.v[p.a] + wp.cross(bodies.w[p.a], ra))
-    slip_old = find_slip(hist_in, start, count, hist_out.feature[e], e)
+    slip_old = wp.vec3d(F0, F0, F0)
+    if prev >= 0:
+        slip_old = hist_in.slip[prev]
     sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, slip_old)
     f = sf.f_visc + sf.f_el * g.n
     phi = TWO_FIFTHS * sf.f_el * g.delta / g.weight  # unweighted Hertz energy 2/5 k_n δ^2.5
@@ -577,11 +592,16 @@ def entry_force_kernel(vertex: bool):
             if wp.static(vertex):
                 e = hist_out.screened[j]
             p = entry_pose(bodies, pairs, hist_out, e)
+            prev = previous_entry(hist_in, hist_out, e)
+            hint = NO_HINT
+            if prev >= 0:
+                hint = hist_in.hint[prev]
             if wp.static(vertex):
-                g = vertex_feature(geom, p, hist_out.feature[e], law.blend)
+                g = vertex_feature(geom, p, hist_out.feature[e], law.blend, hint)
             else:
-                g = edge_feature(geom, p, hist_out.feature[e], law.blend)
-            add_entry_force(bodies, law, p, g, hist_in, hist_out, e)
+                g = edge_feature(geom, p, hist_out.feature[e], law.blend, hint)
+            hist_out.hint[e] = g.hint
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
             j += workers
 
     return entry_forces

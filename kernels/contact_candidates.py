@@ -12,7 +12,7 @@ candidate edges of both bodies, one work item per candidate edge of A), count_ed
 per item: its passing edges of B, as bits, and its place in the pair's range), reserve_edge_pairs
 (thread per pair: the range in the pool) and write_edge_pairs (thread per item with a pass, about
 1 in 8). A pair's entries of one family stay contiguous, in no particular order
-(contact.find_slip searches them).
+(contact.previous_entry searches them).
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the

@@ -39,6 +39,9 @@ class ShapeGeometry:
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
     edge_face_bits: wp.array(dtype=wp.uint64)  # per edge: bits of its two faces (faces < 64)
+    # per edge, for each of its two faces (edge_f order): its place k in that face's vertex loop,
+    # so face_edge_normal[face_vstart[face] + k] is the edge's inward normal within that face
+    edge_face_slot: wp.array(dtype=wp.vec2i)
     vert_edges: wp.array(dtype=wp.uint64)  # per vertex: bit e set for the edges e < 64 ending at it
     vert_dir_start: wp.array(dtype=wp.int32)  # per shape: into vert_dir
     vert_dir: wp.array(dtype=wp.vec3d)  # [vert_dir_start + v V + u]: unit(vertex u - vertex v), zero for u = v

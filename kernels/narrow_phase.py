@@ -119,6 +119,118 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
     return hit
 
 
+NO_HINT = wp.constant(-1)
+
+
+@wp.func
+def hint_of(h: VertexHit) -> int:
+    """The closest feature of a hit as one int: 4 × feature + kind (vertex_vs_polyhedron_hinted)."""
+    return 4 * h.feature + h.kind
+
+
+@wp.func
+def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint: int) -> VertexHit:
+    """The hinted feature (hint_of) as p's closest feature of shape's base polyhedron, if p lies
+    outside P, more than 4 tol from it, and inside that feature's Voronoi region by more than tol:
+    then no other feature can be vertex_vs_polyhedron's answer (the regions are disjoint; the
+    margin covers its tolerance), and the hit is what it would return (a vertex's point is the
+    vertex itself, where the search gives a + 1·(b − a) from one of its edges). Else kind = -1.
+    Any int is a safe hint: a wrong feature fails its region test."""
+    hit = VertexHit()
+    hit.kind = -1
+    if hint < 0:
+        return hit
+    kind = hint % 4
+    f = hint / 4
+    v0 = g.vert_start[shape]
+    e0 = g.edge_start[shape]
+    margin = wp.float64(4.0) * tol
+    if kind == KIND_FACE:
+        # the face's prism: outside its plane, inside every edge line of the face
+        if f >= g.face_count[shape]:
+            return hit
+        fi = g.face_start[shape] + f
+        s = wp.dot(g.face_normal[fi], p) - g.face_offset[fi]
+        if s <= margin:
+            return hit
+        vs = g.face_vstart[fi]
+        for k in range(g.face_vcount[fi]):
+            if wp.dot(p, g.face_edge_normal[vs + k]) - g.face_edge_offset[vs + k] <= tol:
+                return hit
+        hit.sep = s
+        hit.normal = g.face_normal[fi]
+        hit.point = p - s * hit.normal
+    elif kind == KIND_EDGE:
+        # interior of the edge, and p - q in its normal cone: past the edge's line in both faces
+        if f >= g.edge_count[shape]:
+            return hit
+        ev = g.edge_v[e0 + f]
+        a = g.vert[v0 + ev[0]]
+        b = g.vert[v0 + ev[1]]
+        t = closest_on_segment(p, a, b)
+        length = wp.length(b - a)
+        if t * length <= tol or (F1 - t) * length <= tol:
+            return hit
+        ef = g.edge_f[e0 + f]
+        slots = g.edge_face_slot[e0 + f]
+        f0 = g.face_start[shape]
+        for side in range(2):
+            k = g.face_vstart[f0 + ef[side]] + slots[side]
+            if wp.dot(p, g.face_edge_normal[k]) - g.face_edge_offset[k] >= -tol:
+                return hit
+        q = a + t * (b - a)
+        d = wp.length(p - q)
+        if d <= margin:
+            return hit
+        hit.sep = d
+        hit.normal = (p - q) / d
+        hit.point = q
+    elif kind == KIND_VERTEX:
+        # p - v in the vertex's normal cone: against every edge direction at v
+        nv = g.vert_count[shape]
+        if f >= nv or g.edge_count[shape] > 64:
+            return hit
+        v = g.vert[v0 + f]
+        rel = p - v
+        d = wp.length(rel)
+        if d <= margin:
+            return hit
+        dirs = g.vert_dir_start[shape] + f * nv
+        rest = g.vert_edges[v0 + f]
+        mask = wp.uint64(1)
+        e = int(0)
+        while rest != wp.uint64(0):
+            while (rest & mask) == wp.uint64(0):
+                mask = mask << wp.uint64(1)
+                e += 1
+            ev = g.edge_v[e0 + e]
+            u = ev[0]
+            if u == f:
+                u = ev[1]
+            if wp.dot(rel, g.vert_dir[dirs + u]) >= -tol:
+                return hit
+            rest = rest & ~mask
+        hit.sep = d
+        hit.normal = rel / d
+        hit.point = v
+    else:
+        return hit
+    hit.kind = kind
+    hit.feature = f
+    return hit
+
+
+@wp.func
+def vertex_vs_polyhedron_hinted(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, cutoff: wp.float64,
+                                hint: int) -> VertexHit:
+    """vertex_vs_polyhedron, answered by the hinted feature alone when p lies well inside its
+    region (hinted_hit): the feature found last step, for a vertex that moved little."""
+    h = hinted_hit(g, shape, p, tol, hint)
+    if h.kind >= 0:
+        return h
+    return vertex_vs_polyhedron(g, shape, p, tol, cutoff)
+
+
 @wp.struct
 class EdgeHit:
     """Closest points of two segments when interior to both (same frame as the inputs)."""

@@ -62,7 +62,7 @@ def vertex_entry_touches(geom: ShapeGeometry, bodies: ck.Bodies, law: ck.Contact
     force), bit 1 its overlap is positive."""
     j = wp.tid()
     if j < hist.used[0]:
-        g = ck.vertex_feature(geom, ck.entry_pose(bodies, pairs, hist, j), hist.feature[j], law.blend)
+        g = ck.vertex_feature(geom, ck.entry_pose(bodies, pairs, hist, j), hist.feature[j], law.blend, ck.NO_HINT)
         out[j] = g.valid + 2 * int(g.delta > wp.float64(0.0))
 
 
