@@ -24,7 +24,7 @@ import warp as wp
 
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
                       pair_pose, vertex_point, vertex_side)
-from .geometry import F0, ShapeGeometry, closest_on_segment
+from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment
 from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
@@ -275,16 +275,11 @@ def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, neb: int) ->
                 crossing = crossing | mask
         mask = mask << wp.uint64(1)
     passed = wp.uint64(0)
-    rest = crossing
-    mask = wp.uint64(1)
-    eb = int(0)
-    while rest != wp.uint64(0):
-        while (rest & mask) == wp.uint64(0):
-            mask = mask << wp.uint64(1)
-            eb += 1
-        if planes_allow(geom, it, b_edge_hit(geom, it, eb)):
-            passed = passed | mask
-        rest = rest & ~mask
+    w = bit_walk(crossing)
+    while w.rest != wp.uint64(0):
+        if planes_allow(geom, it, b_edge_hit(geom, it, w.index)):
+            passed = passed | w.mask
+        w = bit_walk_next(w)
     return passed
 
 

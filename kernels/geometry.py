@@ -49,6 +49,44 @@ class ShapeGeometry:
     aabb_half: wp.array(dtype=wp.vec3d)
 
 
+@wp.struct
+class BitWalk:
+    """A walk over the set bits of a uint64, lowest first: index and mask of the current bit,
+    rest the bits not yet visited (current included); done when rest is 0. The mask runs along
+    with the index (a shift by a loop index cost ~18 ns per step in CPU-compiled loops)."""
+
+    rest: wp.uint64
+    mask: wp.uint64
+    index: int
+
+
+@wp.func
+def bit_seek(w: BitWalk) -> BitWalk:
+    out = w
+    while out.rest != wp.uint64(0) and (out.rest & out.mask) == wp.uint64(0):
+        out.mask = out.mask << wp.uint64(1)
+        out.index += 1
+    return out
+
+
+@wp.func
+def bit_walk(bits: wp.uint64) -> BitWalk:
+    """At the lowest set bit of bits."""
+    w = BitWalk()
+    w.rest = bits
+    w.mask = wp.uint64(1)
+    w.index = 0
+    return bit_seek(w)
+
+
+@wp.func
+def bit_walk_next(w: BitWalk) -> BitWalk:
+    """At the next set bit."""
+    out = w
+    out.rest = w.rest & ~w.mask
+    return bit_seek(out)
+
+
 @wp.func
 def point_in_face(g: ShapeGeometry, shape: int, face: int, p: wp.vec3d, tol: wp.float64) -> bool:
     """True if p, projected along the face normal, lies in the closed face polygon (tol in m):

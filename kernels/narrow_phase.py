@@ -13,7 +13,7 @@ normal, out of A) with plane_distance (depth of a point inside a base polyhedron
 """
 import warp as wp
 
-from .geometry import F0, F1, ShapeGeometry, closest_on_segment, point_in_face
+from .geometry import F0, F1, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, point_in_face
 
 wp.set_module_options({"enable_backward": False})
 
@@ -196,20 +196,15 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
         if d <= margin:
             return hit
         dirs = g.vert_dir_start[shape] + f * nv
-        rest = g.vert_edges[v0 + f]
-        mask = wp.uint64(1)
-        e = int(0)
-        while rest != wp.uint64(0):
-            while (rest & mask) == wp.uint64(0):
-                mask = mask << wp.uint64(1)
-                e += 1
-            ev = g.edge_v[e0 + e]
+        w = bit_walk(g.vert_edges[v0 + f])
+        while w.rest != wp.uint64(0):
+            ev = g.edge_v[e0 + w.index]
             u = ev[0]
             if u == f:
                 u = ev[1]
             if wp.dot(rel, g.vert_dir[dirs + u]) >= -tol:
                 return hit
-            rest = rest & ~mask
+            w = bit_walk_next(w)
         hit.sep = d
         hit.normal = rel / d
         hit.point = v
