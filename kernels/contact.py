@@ -573,13 +573,13 @@ def entry_force_kernel(vertex: bool):
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
     entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
     the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
-    path needs far more registers: 238, sm_90). Register cap on the vertex kernel: 146 -> 128
-    (ptxas, sm_90, at 7cbc1e5) spills ~0.3 kB but fits 512 threads per SM instead of 448; measured
-    on the H100, 1e5-body settled pile: 0.81 -> 0.71 ms (the edge kernel got slower capped: not
-    capped)."""
+    path needs far more registers: 242, sm_90). No register cap: with the feature hint, the H100
+    (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers,
+    ptxas sm_90) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
+    80 and 0.915 at 64; the edge kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
+    (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
 
-    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces",
-               cuda_max_registers=128 if vertex else None)
+    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                      hist_out: History, workers: int):
         j = wp.tid()

@@ -309,11 +309,14 @@ def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: in
     return out
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=64)
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
                      workers: int):
     """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes as
-    bits, and take the item's place in its pair's range (hist.e_count, zeroed by the cull)."""
+    bits, and take the item's place in its pair's range (hist.e_count, zeroed by the cull).
+    Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
+    blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
+    0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
