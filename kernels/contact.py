@@ -15,8 +15,9 @@ planes, then one thread per feature left evaluates it (vertex_contact_forces,
 edge_contact_forces) and adds its force and torque to both bodies with atomics. Spreading a
 pair's features over threads keeps the threads of a GPU warp on the same short path instead of
 one thread looping over every feature of its pair. The list doubles as the tangential history:
-each entry keeps its spring δ_s, and the next step looks it up by feature in the previous step's
-list (``hist_in``).
+each entry keeps its spring δ_s and the closest feature its search found, and the next step looks
+both up by feature in the previous step's list (``hist_in``, previous_entry); the feature is tried
+first, as a hint (narrow_phase.hinted_hit).
 """
 import warp as wp
 
