@@ -355,34 +355,30 @@ class VertexSide:
 
 
 @wp.func
-def vertex_side(geom: ShapeGeometry, p: PairPose, k: int) -> VertexSide:
-    """Vertex k of A against P_B (k < V_A), or vertex k - V_A of B against P_A. The two branches
-    mirror each other field by field; a constructor called from both, or wp.where per field,
-    gave the vertex kernel 104 and 96 B of stack against 80 B (ptxas, sm_90)."""
+def side_of(on_a: int, sv: int, sp: int, kv: int, R_vp: wp.quatd, t_vp: wp.vec3d, R_pv: wp.quatd, qv: wp.quatd,
+            qp: wp.quatd, xp: wp.vec3d) -> VertexSide:
+    """A VertexSide from its fields."""
     out = VertexSide()
-    nva = geom.vert_count[p.sa]
-    out.on_a = int(k < nva)
-    if k < nva:
-        out.sv = p.sa
-        out.sp = p.sb
-        out.kv = k
-        out.R_vp = p.fr.R_ab
-        out.t_vp = p.fr.t_ab
-        out.R_pv = p.fr.R_ba
-        out.qv = p.qa
-        out.qp = p.qb
-        out.xp = p.xb
-    else:
-        out.sv = p.sb
-        out.sp = p.sa
-        out.kv = k - nva
-        out.R_vp = p.fr.R_ba
-        out.t_vp = p.fr.t_ba
-        out.R_pv = p.fr.R_ab
-        out.qv = p.qb
-        out.qp = p.qa
-        out.xp = p.xa
+    out.on_a = on_a
+    out.sv = sv
+    out.sp = sp
+    out.kv = kv
+    out.R_vp = R_vp
+    out.t_vp = t_vp
+    out.R_pv = R_pv
+    out.qv = qv
+    out.qp = qp
+    out.xp = xp
     return out
+
+
+@wp.func
+def vertex_side(geom: ShapeGeometry, p: PairPose, k: int) -> VertexSide:
+    """Vertex k of A against P_B (k < V_A), or vertex k - V_A of B against P_A."""
+    nva = geom.vert_count[p.sa]
+    if k < nva:
+        return side_of(1, p.sa, p.sb, k, p.fr.R_ab, p.fr.t_ab, p.fr.R_ba, p.qa, p.qb, p.xb)
+    return side_of(0, p.sb, p.sa, k - nva, p.fr.R_ba, p.fr.t_ba, p.fr.R_ab, p.qb, p.qa, p.xa)
 
 
 @wp.func
@@ -575,8 +571,9 @@ def entry_force_kernel(vertex: bool):
     entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
     the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
     path needs far more registers: 242, sm_90). No register cap: with the feature hint, the H100
-    (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers,
-    ptxas sm_90) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
+    (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers
+    there, ptxas sm_90; 160 since vertex_side builds through side_of, still one 256-thread block
+    per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
     80 and 0.915 at 64; the edge kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
 

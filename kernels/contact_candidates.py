@@ -259,7 +259,7 @@ def far_edge_pairs(geom: ShapeGeometry, it: EdgeItem, hist: History, e: int, end
 
 
 @wp.func
-def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, neb: int) -> wp.uint64:
+def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
     """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge
     (edge_pair_may_touch), in two passes: edge_vs_edge over the candidates, then planes_allow over
     those that pass, the k-th of each thread together, so that the face loops of a GPU warp's
@@ -292,18 +292,15 @@ def bit_count(bits: wp.uint64) -> int:
 
 
 @wp.func
-def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: int, k0: int, neb: int) -> int:
+def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: int, k0: int) -> int:
     """Write the pairs of the passed bits from entry e on (up to end); returns the next entry."""
     out = e
-    bit = wp.uint64(1)
-    for eb in range(wp.min(neb, EDGE_BITS)):
-        if passed < bit:
-            break
-        if (passed & bit) != wp.uint64(0):
-            if out < end:
-                write_entry(hist, out, slot, k0 + eb)
-            out += 1
-        bit = bit << wp.uint64(1)
+    w = bit_walk(passed)
+    while w.rest != wp.uint64(0):
+        if out < end:
+            write_entry(hist, out, slot, k0 + w.index)
+        out += 1
+        w = bit_walk_next(w)
     return out
 
 
@@ -319,7 +316,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         neb = geom.edge_count[it.p.sb]
-        passed = bit_pairs(geom, it, work.near_b[it.slot], neb)
+        passed = bit_pairs(geom, it, work.near_b[it.slot])
         n = bit_count(passed)
         if neb > EDGE_BITS:
             n += far_edge_pairs(geom, it, hist, 0, 0, 0)
@@ -343,7 +340,7 @@ def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         neb = geom.edge_count[sb]
         end = hist.e_start[slot] + hist.e_count[slot]
         k0 = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * neb
-        e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0, neb)
+        e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0)
         if neb > EDGE_BITS:
             far_edge_pairs(geom, edge_item(geom, bodies, pairs, work, i), hist, e, end, k0)
         j += workers
