@@ -33,7 +33,7 @@ from cuda_timing import kernel_times
 from dpdem_warp.bonds import BondMaterial, BondSet
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.ice_sheet import add_sheet
-from dpdem_warp.kernels.integration import advance_step, integrate_bodies
+from dpdem_warp.kernels.integration import advance_step
 from dpdem_warp.materials import Material
 from dpdem_warp.sheet import hex_sheet, square_sheet
 from dpdem_warp.simulator import Simulator
@@ -145,8 +145,7 @@ def bench_one(n: int, args, order: str) -> dict:
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
         def integrate():
-            wp.launch(integrate_bodies, n_el, [bodies, model.inertia, sim.gravity, sim.dt, sim.step_counter,
-                                               sim.collision.errors], device=dev)
+            sim.integrate()
             wp.launch(advance_step, 1, [sim.step_counter], device=dev)
 
         split["integrate"] = run_phase(integrate)

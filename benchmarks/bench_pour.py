@@ -33,7 +33,6 @@ import warp as wp
 
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels.broad_phase import rebuild_due
-from dpdem_warp.kernels.integration import integrate_bodies
 from dpdem_warp.simulator import Simulator
 from cuda_timing import kernel_times
 from pile_tile import (REFERENCE_SPEED, TILE_PATH, WALL, add_container, contact_stats, extents, input_pose, load_tile,
@@ -118,8 +117,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
 
     def integrate():
         for _ in range(reps):
-            wp.launch(integrate_bodies, model.n_bodies, [sim.bodies, model.inertia, sim.gravity, sim.dt,
-                                                         sim.step_counter, c.errors], device=device)
+            sim.integrate()
     res["phase_integrate_s"] = timed(integrate, repeats, device) / reps
 
     def bookkeeping():

@@ -55,6 +55,7 @@ from scipy.spatial.transform import Rotation
 
 from .kernels import bond as kb
 from .kernels.broad_phase import BondAdjacency, ContactHandover
+from .launching import launch_loop, loop_workers
 
 PLACEMENTS = ("corners", "moment")
 LOG_FIELDS = ("time", "step", "bond", "point", "point_index", "body_i", "body_j", "mode", "x", "y", "z",
@@ -416,10 +417,10 @@ class BondPhase:
         law.sqrt_d11, law.sqrt_d22 = math.sqrt(mat.d11), math.sqrt(mat.d22)
         law.sigma_t, law.cohesion, law.tan_phi = mat.sigma_t, mat.cohesion, mat.tan_phi
         law.damped = int(mat.damping_ratio > 0)
-        law.extrapolate = int(moment)
-        law.failure = 1
-        law.forces = 1
         self.law = law
+        self.kernel = kb.BOND_KERNELS[(moment, False)]
+        self.probe_kernel = kb.BOND_KERNELS[(moment, True)]
+        self.workers = loop_workers(dev)
 
         cap = int(log_capacity) if log_capacity is not None else max(1, min(P, 1 << 20))
         if cap < 1:
@@ -438,7 +439,7 @@ class BondPhase:
         L.tau = wp.zeros(cap, dtype=wp.float64, device=dev)
         L.energy = wp.zeros(cap, dtype=wp.float64, device=dev)
         self.breaklog = L
-        self.diag_off = self._diag(0)
+        self.diag_off = self._diag()  # a placeholder: the step's kernel writes no diagnostics
 
         start, count, other, bond = bonds.adjacency_host()
         adj = BondAdjacency()
@@ -454,9 +455,8 @@ class BondPhase:
         self._entries: list[dict] = []
         self._dummy_step = wp.zeros(1, dtype=wp.int32, device=dev)
 
-    def _diag(self, on: int, n_points: int = 1, n_bonds: int = 1) -> kb.BondDiag:
+    def _diag(self, n_points: int = 1, n_bonds: int = 1) -> kb.BondDiag:
         d = kb.BondDiag()
-        d.on = on
         dev = self.device
         d.sigma = wp.zeros(n_points, dtype=wp.float64, device=dev)
         d.tau = wp.zeros(n_points, dtype=wp.vec3d, device=dev)
@@ -476,9 +476,8 @@ class BondPhase:
         self.dt = sim.dt
         if self.n_bonds == 0:
             return
-        wp.launch(kb.bond_forces, self.n_bonds,
-                  [sim.bodies, self.arrays, self.law, self.breaklog, sim.step_counter, self.diag_off,
-                   sim.collision.handover], device=self.device)
+        launch_loop(self.kernel, self.n_bonds, [sim.bodies, self.arrays, self.law, self.breaklog, sim.step_counter,
+                                                self.diag_off, sim.collision.handover], self.device, self.workers)
 
     def time_step_limit(self, sim=None) -> float:
         """Stable time step of the bond springs [s] (module docstring)."""
@@ -582,7 +581,7 @@ class BondPhase:
 
         if getattr(self, "_probe_cache", None) is None:
             P, nb = max(self.n_points, 1), max(self.n_bonds, 1)
-            d = self._diag(1, P, nb)
+            d = self._diag(P, nb)
             bodies = Bodies()
             m = self.model
             bodies.shape, bodies.material, bodies.inv_mass, bodies.flags = (m.body_shape, m.body_material, m.inv_mass,
@@ -590,12 +589,10 @@ class BondPhase:
             bodies.f = wp.zeros(m.n_bodies, dtype=wp.vec3d, device=self.device)
             bodies.t = wp.zeros(m.n_bodies, dtype=wp.vec3d, device=self.device)
             law = kb.BondLaw()
-            for k in ("d11", "d22", "sqrt_d11", "sqrt_d22", "tan_phi", "damped", "extrapolate"):
+            for k in ("d11", "d22", "sqrt_d11", "sqrt_d22", "tan_phi", "damped"):
                 setattr(law, k, getattr(self.law, k))
-            law.failure = 1  # computes sigma_f / tau_f ...
-            law.sigma_t = math.inf  # ... but nothing can fail
+            law.sigma_t = math.inf  # the failure check computes sigma_f / tau_f, but nothing can fail
             law.cohesion = math.inf
-            law.forces = 1
             log = kb.BreakLog()
             log.capacity = 0
             log.count = wp.zeros(1, dtype=wp.int32, device=self.device)
@@ -615,8 +612,8 @@ class BondPhase:
         bodies.f.zero_()
         bodies.t.zero_()
         if self.n_bonds:
-            wp.launch(kb.bond_forces, self.n_bonds, [bodies, self.arrays, law, log, self._dummy_step, d, handover],
-                      device=self.device)
+            launch_loop(self.probe_kernel, self.n_bonds, [bodies, self.arrays, law, log, self._dummy_step, d, handover],
+                        self.device, self.workers)
         return d, bodies
 
     def probe(self, state) -> dict:

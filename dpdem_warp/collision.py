@@ -14,6 +14,7 @@ from .kernels.contact_candidates import (EdgeWork, clear_pair_sums, count_edge_p
                                          list_sub_contacts, reserve_edge_pairs, screen_vertex_entries,
                                          write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
+from .launching import launch_loop, loop_workers
 
 
 class CollisionPipeline:
@@ -109,11 +110,7 @@ class CollisionPipeline:
         self.edge_work.passing = SlotList()
         self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
         self.edge_work.passing.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        # the per-step pair and sub-contact kernels are fixed launches of `workers` threads that loop
-        # over their lists (capturable whatever the counts): enough to fill a GPU; one on CPU, where
-        # every thread of a launch copies the kernel's struct arguments
-        d = wp.get_device(dev)
-        self.workers = 8 * d.sm_count * 256 if d.is_cuda else 1
+        self.workers = loop_workers(dev)  # the per-step pair and sub-contact kernels loop over their lists
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
         self.motion.x_pairs = wp.zeros_like(state.x)
@@ -202,9 +199,8 @@ class CollisionPipeline:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
     def _launch(self, kernel, capacity, args):
-        """A looping kernel: min(capacity, workers) threads, each taking every workers-th item."""
-        w = min(capacity, self.workers)
-        wp.launch(kernel, w, [*args, w], device=self.model.device)
+        """A looping kernel (launching.launch_loop) over at most capacity items."""
+        launch_loop(kernel, capacity, args, self.model.device, self.workers)
 
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the cull and the candidate listing, with the

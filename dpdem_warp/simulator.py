@@ -11,6 +11,7 @@ import warp as wp
 from .collision import CollisionPipeline
 from .kernels import contact as kc
 from .kernels.integration import advance_step, integrate_bodies
+from .launching import launch_loop
 from .timestep import choose_time_step, contact_time_step
 
 
@@ -85,10 +86,14 @@ class Simulator:
         self.collision.contact(self.bodies, self.law)
         for p in self.phases:
             p.apply(self)
-        wp.launch(integrate_bodies, self.model.n_bodies,
-                  [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors],
-                  device=self.device)
+        self.integrate()
         wp.launch(advance_step, 1, [self.step_counter], device=self.device)
+
+    def integrate(self) -> None:
+        """Advance the bodies one step with the forces and torques they hold (launch only)."""
+        launch_loop(integrate_bodies, self.model.n_bodies,
+                    [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors],
+                    self.device, self.collision.workers)
 
     def step(self) -> None:
         """One step, launched directly (no graph); call check() to surface errors."""

@@ -1,8 +1,8 @@
 """Bond forces, damping and failure of the modified RBSM (SPEC §4), plus the small load and
 relaxation kernels of the virtual material tests (dpdem_warp.calibration).
 
-One thread per bond (shared face). The thread reads both body poses once, forms the relative
-transform of body j to body i, and works in body i's frame:
+One thread per bond (shared face) at a time (bond_force_kernel). It reads both body poses once,
+forms the relative transform of body j to body i, and works in body i's frame:
 
 * ``q_rel = q_i⁻¹ q_j q_ji`` (identity at creation), ``δ = R_iᵀ(x_j − x_i) + R_iᵀ R_j t_ji``
   (zero at creation); point k (body-i frame position p_k) then has the relative displacement
@@ -84,9 +84,6 @@ class BondLaw:
     cohesion: wp.float64  # c [Pa]
     tan_phi: wp.float64  # tan of the internal friction angle
     damped: int  # 1: bond damping on (ζ > 0)
-    extrapolate: int  # 1: failure at the face corners from the points' linear field (moment placement)
-    failure: int  # 1: check failure (0: probe only)
-    forces: int  # 1: add forces to the bodies (0: probe only)
 
 
 @wp.struct
@@ -108,9 +105,9 @@ class BreakLog:
 
 @wp.struct
 class BondDiag:
-    """Optional per-point output (on == 1), world frame. Points that are broken are not written."""
+    """Per-point output of the probe kernel (bond_force_kernel with diagnostics), world frame.
+    Points that are broken are not written."""
 
-    on: int
     sigma: wp.array(dtype=wp.float64)  # σ at the point [Pa]
     tau: wp.array(dtype=wp.vec3d)  # τ⃗ at the point [Pa]
     strain: wp.array(dtype=wp.vec2d)  # (ε_n, ε_t)
@@ -143,163 +140,174 @@ def point_stress(law: BondLaw, p: wp.vec3d, delta: wp.vec3d, qv: wp.vec3d, qw2: 
     return out
 
 
-@wp.kernel
-def bond_forces(
-    bodies: Bodies,
-    B: BondArrays,
-    law: BondLaw,
-    log: BreakLog,
-    step: wp.array(dtype=wp.int32),
-    diag: BondDiag,
-    handover: ContactHandover,
-):
-    b = wp.tid()
-    mask = B.mask[b]
-    if mask == 0:
-        return
-    ij = B.body[b]
-    i = ij[0]
-    j = ij[1]
-    xi = bodies.x[i]
-    qi = bodies.q[i]
-    xj = bodies.x[j]
-    qj = bodies.q[j]
-    q_ij = wp.quat_inverse(qi) * qj  # R_iᵀ R_j
-    q_rel = q_ij * B.q_ji[b]
-    delta = wp.quat_rotate_inv(qi, xj - xi) + wp.quat_rotate(q_ij, B.t_ji[b])
-    qv = wp.vec3d(q_rel[0], q_rel[1], q_rel[2])
-    qw2 = wp.float64(2.0) * q_rel[3]
-    n0 = wp.vec3d(B.normal[b])
-    nb = wp.normalize(n0 + wp.quat_rotate(q_rel, n0))
-    inv_lc = wp.float64(B.inv_lc[b])
-    p0 = B.pstart[b]
-    npt = B.pstart[b + 1] - p0
+def bond_force_kernel(extrapolate: bool, diagnostics: bool):
+    """The bond kernel of one placement and output: ``extrapolate`` (the ``moment`` placement's
+    corner check, module docstring) and ``diagnostics`` (per-point output into BondDiag, for
+    BondPhase.probe) are compiled in or out, so the step's kernel carries neither the corner sums
+    of the other placement nor the probe's stores. `workers` threads each take every workers-th
+    bond: a fixed launch (capturable), one thread on the CPU, where every thread of a launch copies
+    the kernel's struct arguments."""
+    tag = ("moment" if extrapolate else "corners") + ("_probe" if diagnostics else "")
 
-    v0 = wp.vec3d(F0, F0, F0)
-    om = wp.vec3d(F0, F0, F0)
-    gam = F0
-    if law.damped == 1:
-        gam = wp.float64(B.damp[b])
-        wi = wp.quat_rotate_inv(qi, bodies.w[i])
-        wj = wp.quat_rotate_inv(qi, bodies.w[j])
-        v0 = wp.quat_rotate_inv(qi, bodies.v[j] - bodies.v[i]) + wp.cross(wj, wp.quat_rotate_inv(qi, xi - xj))
-        om = wj - wi
+    @wp.func(name=f"bond_step_{tag}")
+    def bond_step(bodies: Bodies, B: BondArrays, law: BondLaw, log: BreakLog, step: wp.array(dtype=wp.int32),
+                  diag: BondDiag, handover: ContactHandover, b: int):
+        mask = B.mask[b]
+        if mask == 0:
+            return
+        ij = B.body[b]
+        i = ij[0]
+        j = ij[1]
+        xi = bodies.x[i]
+        qi = bodies.q[i]
+        xj = bodies.x[j]
+        qj = bodies.q[j]
+        q_ij = wp.quat_inverse(qi) * qj  # R_iᵀ R_j
+        q_rel = q_ij * B.q_ji[b]
+        delta = wp.quat_rotate_inv(qi, xj - xi) + wp.quat_rotate(q_ij, B.t_ji[b])
+        qv = wp.vec3d(q_rel[0], q_rel[1], q_rel[2])
+        qw2 = wp.float64(2.0) * q_rel[3]
+        n0 = wp.vec3d(B.normal[b])
+        nb = wp.normalize(n0 + wp.quat_rotate(q_rel, n0))
+        inv_lc = wp.float64(B.inv_lc[b])
+        p0 = B.pstart[b]
+        npt = B.pstart[b + 1] - p0
 
-    f_sum = wp.vec3d(F0, F0, F0)
-    t_i = wp.vec3d(F0, F0, F0)
-    t_j = wp.vec3d(F0, F0, F0)
-    # area-weighted sums for the linear stress field (extrapolate)
-    a_sum = F0
-    c_sum = wp.vec3d(F0, F0, F0)
-    s0 = F0
-    s1 = wp.vec3d(F0, F0, F0)
-    t0 = wp.vec3d(F0, F0, F0)
-    t1 = wp.mat33d()
-    for k in range(npt):
-        if (mask & (1 << k)) != 0:
-            p = wp.vec3d(B.point[p0 + k])
-            ak = wp.float64(B.area[p0 + k])
-            ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
-            s = ps.sigma
-            tv = ps.tau
-            f = ak * (s * nb + tv)
-            if law.damped == 1:
-                vr = v0 + wp.cross(om, p)
-                vn = wp.dot(vr, nb)
-                f = f + (ak * gam) * (law.sqrt_d11 * vn * nb + law.sqrt_d22 * (vr - vn * nb))
-            f_sum = f_sum + f
-            t_i = t_i + wp.cross(p, f)
-            t_j = t_j + wp.cross(p + ps.d, f)
-            if law.extrapolate == 1:
-                a_sum += ak
-                c_sum = c_sum + ak * p
-                s0 += ak * s
-                s1 = s1 + (ak * s) * p
-                t0 = t0 + ak * tv
-                t1 = t1 + ak * wp.outer(tv, p)
-            if diag.on == 1:
-                g = p0 + k
-                diag.sigma[g] = s
-                diag.tau[g] = wp.quat_rotate(qi, tv)
-                diag.strain[g] = wp.vec2d(s / law.d11, wp.length(tv) / law.d22)
-                diag.force[g] = wp.quat_rotate(qi, f)
-                diag.pos[g] = xi + wp.quat_rotate(qi, p)
-                diag.energy[g] = HALF * ak / inv_lc * (s * s / law.d11 + wp.dot(tv, tv) / law.d22)
-    if diag.on == 1:
-        diag.normal[b] = wp.quat_rotate(qi, nb)
+        v0 = wp.vec3d(F0, F0, F0)
+        om = wp.vec3d(F0, F0, F0)
+        gam = F0
+        if law.damped == 1:
+            gam = wp.float64(B.damp[b])
+            wi = wp.quat_rotate_inv(qi, bodies.w[i])
+            wj = wp.quat_rotate_inv(qi, bodies.w[j])
+            v0 = wp.quat_rotate_inv(qi, bodies.v[j] - bodies.v[i]) + wp.cross(wj, wp.quat_rotate_inv(qi, xi - xj))
+            om = wj - wi
 
-    if law.forces == 1:
+        f_sum = wp.vec3d(F0, F0, F0)
+        t_i = wp.vec3d(F0, F0, F0)
+        t_j = wp.vec3d(F0, F0, F0)
+        # area-weighted sums for the linear stress field (extrapolate)
+        a_sum = F0
+        c_sum = wp.vec3d(F0, F0, F0)
+        s0 = F0
+        s1 = wp.vec3d(F0, F0, F0)
+        t0 = wp.vec3d(F0, F0, F0)
+        t1 = wp.mat33d()
+        for k in range(npt):
+            if (mask & (1 << k)) != 0:
+                p = wp.vec3d(B.point[p0 + k])
+                ak = wp.float64(B.area[p0 + k])
+                ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
+                s = ps.sigma
+                tv = ps.tau
+                f = ak * (s * nb + tv)
+                if law.damped == 1:
+                    vr = v0 + wp.cross(om, p)
+                    vn = wp.dot(vr, nb)
+                    f = f + (ak * gam) * (law.sqrt_d11 * vn * nb + law.sqrt_d22 * (vr - vn * nb))
+                f_sum = f_sum + f
+                t_i = t_i + wp.cross(p, f)
+                t_j = t_j + wp.cross(p + ps.d, f)
+                if wp.static(extrapolate):
+                    a_sum += ak
+                    c_sum = c_sum + ak * p
+                    s0 += ak * s
+                    s1 = s1 + (ak * s) * p
+                    t0 = t0 + ak * tv
+                    t1 = t1 + ak * wp.outer(tv, p)
+                if wp.static(diagnostics):
+                    g = p0 + k
+                    diag.sigma[g] = s
+                    diag.tau[g] = wp.quat_rotate(qi, tv)
+                    diag.strain[g] = wp.vec2d(s / law.d11, wp.length(tv) / law.d22)
+                    diag.force[g] = wp.quat_rotate(qi, f)
+                    diag.pos[g] = xi + wp.quat_rotate(qi, p)
+                    diag.energy[g] = HALF * ak / inv_lc * (s * s / law.d11 + wp.dot(tv, tv) / law.d22)
+        if wp.static(diagnostics):
+            diag.normal[b] = wp.quat_rotate(qi, nb)
+
         fw = wp.quat_rotate(qi, f_sum)
         wp.atomic_add(bodies.f, i, fw)
         wp.atomic_add(bodies.t, i, wp.quat_rotate(qi, t_i))
         wp.atomic_add(bodies.f, j, -fw)
         wp.atomic_add(bodies.t, j, -(wp.quat_rotate(qi, t_j) + wp.cross(xi - xj, fw)))
 
-    if law.failure == 0:
-        return
-    full = (1 << npt) - 1
-    use_field = law.extrapolate == 1 and mask == full
-    cen = wp.vec3d(F0, F0, F0)
-    s_bar = F0
-    m_s = wp.vec3d(F0, F0, F0)
-    t_bar = wp.vec3d(F0, F0, F0)
-    m_t = wp.mat33d()
-    if use_field:
-        cen = c_sum / a_sum
-        s_bar = s0 / a_sum
-        m_s = s1 - s0 * cen
-        t_bar = t0 / a_sum
-        m_t = t1 - wp.outer(t0, cen)
-    new_mask = mask
-    lost = int(0)
-    # second pass: the point stresses are recomputed (cheaper on a GPU than keeping them in a
-    # dynamically indexed local array, which lives in local memory)
-    for k in range(npt):
-        bit = 1 << k
-        if (mask & bit) != 0:
-            p = wp.vec3d(B.point[p0 + k])
-            ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
-            sf = ps.sigma
-            tf = wp.length(ps.tau)
-            if use_field:
-                e = wp.vec3d(B.extrap[p0 + k])
-                sf = s_bar + wp.dot(e, m_s)
-                tf = wp.length(t_bar + m_t * e)
-            if diag.on == 1:
-                diag.sigma_f[p0 + k] = sf
-                diag.tau_f[p0 + k] = tf
-            mode = int(0)
-            if sf > law.sigma_t:
-                mode = MODE_TENSION
-            elif tf > law.cohesion + wp.max(-sf, F0) * law.tan_phi:
-                mode = MODE_SHEAR
-            if mode != 0:
-                new_mask = new_mask & (~bit)
-                lost += 1
-                B.point_state[p0 + k] = mode
-                slot = wp.atomic_add(log.count, 0, 1)
-                if slot < log.capacity:
-                    ak = wp.float64(B.area[p0 + k])
-                    log.step[slot] = step[0]
-                    log.bond[slot] = b
-                    log.point[slot] = k
-                    log.mode[slot] = mode
-                    log.pos[slot] = xi + wp.quat_rotate(qi, p)
-                    log.sigma[slot] = sf
-                    log.tau[slot] = tf
-                    log.energy[slot] = HALF * ak / inv_lc * (ps.sigma * ps.sigma / law.d11
-                                                             + wp.dot(ps.tau, ps.tau) / law.d22)
-    if lost > 0:
-        B.mask[b] = new_mask
-        left = B.intact[b] - lost
-        B.intact[b] = left
-        wp.atomic_add(log.totals, TOT_POINTS, lost)
-        if left == 0:
-            wp.atomic_add(log.totals, TOT_BONDS, 1)
-            pair_slot = handover.bond_slot[b]  # contact takes the pair over from the next step on
-            if pair_slot >= 0:
-                handover.listed.slot[wp.atomic_add(handover.listed.n, 0, 1)] = pair_slot
-                handover.list_due[0] = 1
+        full = (1 << npt) - 1
+        use_field = wp.static(extrapolate) and mask == full
+        cen = wp.vec3d(F0, F0, F0)
+        s_bar = F0
+        m_s = wp.vec3d(F0, F0, F0)
+        t_bar = wp.vec3d(F0, F0, F0)
+        m_t = wp.mat33d()
+        if use_field:
+            cen = c_sum / a_sum
+            s_bar = s0 / a_sum
+            m_s = s1 - s0 * cen
+            t_bar = t0 / a_sum
+            m_t = t1 - wp.outer(t0, cen)
+        new_mask = mask
+        lost = int(0)
+        # second pass: the point stresses are recomputed (cheaper on a GPU than keeping them in a
+        # dynamically indexed local array, which lives in local memory)
+        for k in range(npt):
+            bit = 1 << k
+            if (mask & bit) != 0:
+                p = wp.vec3d(B.point[p0 + k])
+                ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
+                sf = ps.sigma
+                tf = wp.length(ps.tau)
+                if use_field:
+                    e = wp.vec3d(B.extrap[p0 + k])
+                    sf = s_bar + wp.dot(e, m_s)
+                    tf = wp.length(t_bar + m_t * e)
+                if wp.static(diagnostics):
+                    diag.sigma_f[p0 + k] = sf
+                    diag.tau_f[p0 + k] = tf
+                mode = int(0)
+                if sf > law.sigma_t:
+                    mode = MODE_TENSION
+                elif tf > law.cohesion + wp.max(-sf, F0) * law.tan_phi:
+                    mode = MODE_SHEAR
+                if mode != 0:
+                    new_mask = new_mask & (~bit)
+                    lost += 1
+                    B.point_state[p0 + k] = mode
+                    slot = wp.atomic_add(log.count, 0, 1)
+                    if slot < log.capacity:
+                        ak = wp.float64(B.area[p0 + k])
+                        log.step[slot] = step[0]
+                        log.bond[slot] = b
+                        log.point[slot] = k
+                        log.mode[slot] = mode
+                        log.pos[slot] = xi + wp.quat_rotate(qi, p)
+                        log.sigma[slot] = sf
+                        log.tau[slot] = tf
+                        log.energy[slot] = HALF * ak / inv_lc * (ps.sigma * ps.sigma / law.d11
+                                                                 + wp.dot(ps.tau, ps.tau) / law.d22)
+        if lost > 0:
+            B.mask[b] = new_mask
+            left = B.intact[b] - lost
+            B.intact[b] = left
+            wp.atomic_add(log.totals, TOT_POINTS, lost)
+            if left == 0:
+                wp.atomic_add(log.totals, TOT_BONDS, 1)
+                pair_slot = handover.bond_slot[b]  # contact takes the pair over from the next step on
+                if pair_slot >= 0:
+                    handover.listed.slot[wp.atomic_add(handover.listed.n, 0, 1)] = pair_slot
+                    handover.list_due[0] = 1
+
+    @wp.kernel(name=f"bond_forces_{tag}")
+    def bond_forces(bodies: Bodies, B: BondArrays, law: BondLaw, log: BreakLog, step: wp.array(dtype=wp.int32),
+                    diag: BondDiag, handover: ContactHandover, workers: int):
+        b = wp.tid()
+        while b < B.mask.shape[0]:
+            bond_step(bodies, B, law, log, step, diag, handover, b)
+            b += workers
+
+    return bond_forces
+
+
+BOND_KERNELS = {(e, g): bond_force_kernel(e, g) for e in (False, True) for g in (False, True)}
 
 
 # ----------------------------------------------------------------------------- virtual-test helpers

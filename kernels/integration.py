@@ -38,17 +38,10 @@ def free_rotation(q: Any, L: Any, inertia: Any, dt: Any):
     return wp.normalize(q), L
 
 
-@wp.kernel
-def integrate_bodies(
-    bodies: Bodies,
-    inertia: wp.array(dtype=wp.vec3d),
-    gravity: wp.vec3d,
-    dt: wp.float64,
-    step: wp.array(dtype=wp.int32),
-    errors: wp.array(dtype=wp.int32),
-):
-    """Advance one step; body forces/torques must hold this step's totals (world frame)."""
-    i = wp.tid()
+@wp.func
+def integrate_body(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), gravity: wp.vec3d, dt: wp.float64,
+                   step: wp.array(dtype=wp.int32), errors: wp.array(dtype=wp.int32), i: int):
+    """Advance body i one step; its force/torque must hold this step's totals (world frame)."""
     flag = bodies.flags[i]
     if flag == FLAG_FIXED:
         return
@@ -78,6 +71,24 @@ def integrate_bodies(
     bodies.q[i] = q
     bodies.v[i] = v
     bodies.w[i] = w
+
+
+@wp.kernel
+def integrate_bodies(
+    bodies: Bodies,
+    inertia: wp.array(dtype=wp.vec3d),
+    gravity: wp.vec3d,
+    dt: wp.float64,
+    step: wp.array(dtype=wp.int32),
+    errors: wp.array(dtype=wp.int32),
+    workers: int,
+):
+    """Advance every body one step (integrate_body), `workers` threads each taking every
+    workers-th body (launching.launch_loop)."""
+    i = wp.tid()
+    while i < bodies.x.shape[0]:
+        integrate_body(bodies, inertia, gravity, dt, step, errors, i)
+        i += workers
 
 
 @wp.kernel

@@ -170,7 +170,7 @@ def test_nan_names_body_and_step():
 
 
 NAN_STEP = (
-    "kernels/integration.py integrate_bodies, 'if not wp.isfinite(s): errors[ERR_NAN_BODY] = i + 1; "
+    "kernels/integration.py integrate_body, 'if not wp.isfinite(s): errors[ERR_NAN_BODY] = i + 1; "
     "errors[ERR_NAN_STEP] = step[0]': the flags are rewritten at every step the body stays "
     "non-finite, and Simulator.check() runs once per block (50 steps, always on a GPU with graphs), so "
     "the message names the LAST step of the block (here 60, not 11); a NaN that spreads through "
