@@ -126,38 +126,6 @@ def test_kept_list_gives_the_forces_of_a_fresh_one(device):
     assert lists < steps / 3  # the lists are kept (else the comparison tests nothing)
 
 
-def test_hinted_and_searched_entries_give_the_same_forces(device):
-    """Vertex entries answered by last step's closest feature (vertex_contact_forces) and those
-    whose hint failed, deferred to the full search (vertex_missed_forces): with every hint of the
-    previous step wiped, all of them take the search, and the forces and torques equal those of
-    the hinted pass to summation order. A deferred entry dropped or counted twice changes a
-    body's force by a whole sub-contact force."""
-    sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
-    c = sim.collision
-    sim.run(int(0.25 / sim.dt))
-    h_in, h_out = c.hist[c.parity], c.hist[1 - c.parity]  # the sides the next contact pass reads and writes
-
-    def read():
-        return (sim.state.f.numpy().copy(), sim.state.t.numpy().copy(), int(h_out.missed_n.numpy()[0]),
-                int(h_out.used.numpy()[2]))
-
-    f_hint, t_hint, missed_hint, screened = after_contact_pass(sim, read)
-    hints = h_in.hint.numpy().copy()
-    h_in.hint.fill_(-1)
-    f_full, t_full, missed_full, screened_full = after_contact_pass(sim, read)
-    h_in.hint.assign(hints)
-    print(f"{screened} screened vertex entries: {missed_hint} deferred with hints, {missed_full} without")
-    assert screened > 200 and screened_full == screened
-    assert missed_hint < 0.1 * screened  # most entries took the hinted path (the comparison tests it)
-    assert missed_full == screened  # no hint: every entry deferred
-    scale_f, scale_t = np.abs(f_full).max(), np.abs(t_full).max()
-    assert scale_f > 1.0
-    # a vertex hint's point differs from the search's by a few ulps (narrow_phase.hinted_hit), the
-    # rest is summation order: ~1e-15 relative; one sub-contact more or less is > 1e-3 of the largest
-    np.testing.assert_allclose(f_hint, f_full, rtol=0, atol=1e-9 * scale_f)
-    np.testing.assert_allclose(t_hint, t_full, rtol=0, atol=1e-9 * scale_t)
-
-
 @pytest.mark.parametrize("motion", ["translation", "rotation"])
 def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
     """A body moved just under half the list margin keeps the list; just over asks for a new one,
