@@ -9,7 +9,7 @@ import warp as wp
 
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
-                               edge_contact_forces, vertex_contact_forces, vertex_missed_forces)
+                               edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, clear_pair_sums, count_edge_pairs, keep_vertex_list,
                                          list_sub_contacts, reserve_edge_pairs, screen_vertex_entries,
                                          write_edge_pairs)
@@ -89,8 +89,6 @@ class CollisionPipeline:
             h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
             h.used = wp.zeros(3, dtype=wp.int32, device=dev)
             h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
-            h.missed = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
-            h.missed_n = wp.zeros(1, dtype=wp.int32, device=dev)
             h.hint = wp.full(size, -1, dtype=wp.int32, device=dev)
             h.v_cap = v_cap
             return h
@@ -228,8 +226,7 @@ class CollisionPipeline:
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed edge pairs,
-        screens the listed vertex sub-contacts and evaluates those that pass (by their hint, then
-        the entries whose hint failed by the full search)."""
+        screens the listed vertex sub-contacts and evaluates those that pass."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
@@ -243,7 +240,6 @@ class CollisionPipeline:
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
-        launch(vertex_missed_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         if self.diagnostics_on:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
@@ -274,8 +270,8 @@ class CollisionPipeline:
         cap = self.hist[0].slot.shape[0]
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
-        # slip, hint; per vertex-family entry its screened and missed index), the carry scratch, the
-        # two slot lists, the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
+        # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
+        # the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
         # B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 8)
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
                    + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

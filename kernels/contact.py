@@ -23,8 +23,8 @@ import warp as wp
 
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, VertexHit, bounding_reach, crossed_normal, edge_vs_edge,
-                           hinted_hit, hint_of, plane_distance, vertex_vs_polyhedron_hinted)
+from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
+                           plane_distance, vertex_vs_polyhedron_hinted)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -108,8 +108,6 @@ class History:
     hint: wp.array(dtype=wp.int32)  # per entry: SubGeometry.hint this step (a guess for the next)
     used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family, screened
     screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
-    missed: wp.array(dtype=wp.int32)  # this step's screened entries whose hint failed (missed_n[0] of them)
-    missed_n: wp.array(dtype=wp.int32)  # [1]
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 
@@ -164,7 +162,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     inside P_A whose faces look away from A along the normal (a back edge pushed in) gives no
     sub-contact. The end weight depends on the four segment ends alone; its gradient over them
     (edge_weight_gradient, analytic) is chained to the rigid motions of A and B. hint: a guess of
-    the crossing point's closest feature on P_A (see vertex_feature)."""
+    the crossing point's closest feature on P_A (see vertex_sub_contact)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
@@ -226,6 +224,55 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         out.dw_ta = wp.cross(wp.quat_rotate(qb, a0) + xab, g0) + wp.cross(wp.quat_rotate(qb, a1) + xab, g1)
         out.dw_xb = g2 + g3
         out.dw_tb = wp.cross(wp.quat_rotate(qb, b0), g2) + wp.cross(wp.quat_rotate(qb, b1), g3)
+    return out
+
+
+@wp.func
+def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.quatd, t_vp: wp.vec3d,
+                       R_pv: wp.quatd, qv: wp.quatd, qp: wp.quatd, xp: wp.vec3d, blend: wp.float64,
+                       hint: int) -> SubGeometry:
+    """Vertex kv of shape sv (the vertex body V) against the base polyhedron of shape sp (body P);
+    R_vp, t_vp map V's frame into P's, R_pv back; hint: a guess of the closest feature on P (last
+    step's, or NO_HINT), which saves the search when right (vertex_vs_polyhedron_hinted). Returns n
+    from V toward P (world), the weight w = 1 − ramp(m/blend) from V's support margin m, and w's
+    exact gradient, V in the A slots (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
+    out = SubGeometry()
+    out.valid = 0
+    out.weight = F0
+    out.hint = hint
+    rv = geom.radius[sv]
+    rp = geom.radius[sp]
+    gap = rv + rp
+    vb = geom.vert[geom.vert_start[sv] + kv]
+    p = wp.quat_rotate(R_vp, vb) + t_vp
+    if wp.length(p) > bounding_reach(geom, sp, gap):
+        return out
+    h = vertex_vs_polyhedron_hinted(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap, hint)  # past gap: no contact
+    out.hint = hint_of(h)
+    out.delta = gap - h.sep
+    if out.delta <= F0:
+        return out
+    n_p = -h.normal
+    sm = support_margin(geom, sv, kv, wp.quat_rotate(R_pv, n_p))
+    out.weight = F1 - ramp(sm.value / blend)
+    out.rstar = rv
+    out.n = wp.quat_rotate(qp, n_p)
+    out.c = wp.quat_rotate(qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + xp
+    out.valid = int(out.weight > F0)
+    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
+    if slope > F0:
+        e = wp.vec3d(F0, F0, F0)
+        if h.kind == KIND_EDGE:
+            ev = geom.edge_v[geom.edge_start[sp] + h.feature]
+            v0 = geom.vert_start[sp]
+            e = wp.quat_rotate(qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
+        # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
+        mg = margin_gradient(h.kind, out.n, wp.quat_rotate(qv, sm.direction), e,
+                             wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(qv, vb), wp.quat_rotate(qp, h.point))
+        out.dw_xa = -slope * mg.xv
+        out.dw_ta = -slope * mg.tv
+        out.dw_xb = -slope * mg.xp
+        out.dw_tb = -slope * mg.tp
     return out
 
 
@@ -341,45 +388,11 @@ def vertex_point(geom: ShapeGeometry, v: VertexSide) -> wp.vec3d:
 
 
 @wp.func
-def vertex_hit_contact(geom: ShapeGeometry, v: VertexSide, q: wp.vec3d, h: VertexHit, blend: wp.float64) -> SubGeometry:
-    """Sub-contact of V's vertex (at q in P's frame) from h, its closest feature on P's base
-    polyhedron: n from A to B (world), the weight w = 1 − ramp(m/blend) from V's support margin m
-    and w's exact gradient (U = w(m) φ: the generalised force of the weight is −φ ∇w), in the
-    pair's A and B slots whichever body V is."""
-    out = SubGeometry()
-    out.valid = 0
-    out.weight = F0
-    out.hint = hint_of(h)
-    sv = v.sv
-    sp = v.sp
-    rv = geom.radius[sv]
-    rp = geom.radius[sp]
-    gap = rv + rp
-    out.delta = gap - h.sep
-    if out.delta <= F0:
-        return out
-    n_p = -h.normal
-    sm = support_margin(geom, sv, v.kv, wp.quat_rotate(v.R_pv, n_p))
-    out.weight = F1 - ramp(sm.value / blend)
-    out.rstar = rv
-    out.n = wp.quat_rotate(v.qp, n_p)
-    out.c = wp.quat_rotate(v.qp, HALF * (q + rv * n_p + h.point - rp * n_p)) + v.xp
-    out.valid = int(out.weight > F0)
-    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
-    if slope > F0:
-        e = wp.vec3d(F0, F0, F0)
-        if h.kind == KIND_EDGE:
-            ev = geom.edge_v[geom.edge_start[sp] + h.feature]
-            v0 = geom.vert_start[sp]
-            e = wp.quat_rotate(v.qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
-        # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
-        vb = geom.vert[geom.vert_start[sv] + v.kv]
-        mg = margin_gradient(h.kind, out.n, wp.quat_rotate(v.qv, sm.direction), e,
-                             wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(v.qv, vb), wp.quat_rotate(v.qp, h.point))
-        out.dw_xa = -slope * mg.xv
-        out.dw_ta = -slope * mg.tv
-        out.dw_xb = -slope * mg.xp
-        out.dw_tb = -slope * mg.tp
+def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64, hint: int) -> SubGeometry:
+    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A (hint:
+    see vertex_sub_contact)."""
+    v = vertex_side(geom, p, k)
+    out = vertex_sub_contact(geom, v.sv, v.sp, v.kv, v.R_vp, v.t_vp, v.R_pv, v.qv, v.qp, v.xp, blend, hint)
     if v.on_a == 0:
         out.n = -out.n  # the vertex is B's: A -> B is from the polyhedron to the vertex
         dw_x = out.dw_xa  # V is B here: swap the gradient slots
@@ -389,30 +402,6 @@ def vertex_hit_contact(geom: ShapeGeometry, v: VertexSide, q: wp.vec3d, h: Verte
         out.dw_xb = dw_x
         out.dw_tb = dw_t
     return out
-
-
-@wp.func
-def vertex_tol(geom: ShapeGeometry, v: VertexSide) -> wp.float64:
-    """Tolerance of the closest-feature search on P [m]."""
-    return wp.float64(1.0e-9) * geom.bound[v.sp]
-
-
-@wp.func
-def vertex_feature(geom: ShapeGeometry, p: PairPose, k: int, blend: wp.float64, hint: int) -> SubGeometry:
-    """Feature k < V_A + V_B: vertex k of A against P_B, or vertex k - V_A of B against P_A; hint:
-    a guess of the closest feature on P (last step's, or NO_HINT), which saves the search when
-    right (vertex_vs_polyhedron_hinted)."""
-    v = vertex_side(geom, p, k)
-    q = vertex_point(geom, v)
-    gap = geom.radius[v.sv] + geom.radius[v.sp]
-    if wp.length(q) > bounding_reach(geom, v.sp, gap):
-        out = SubGeometry()
-        out.valid = 0
-        out.weight = F0
-        out.hint = hint
-        return out
-    h = vertex_vs_polyhedron_hinted(geom, v.sp, q, vertex_tol(geom, v), gap, hint)  # past gap: no contact
-    return vertex_hit_contact(geom, v, q, h, blend)
 
 
 @wp.func
@@ -576,76 +565,48 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
-FAMILY_VERTEX_HINTED = 0  # screened vertex entries, answered by their hint alone (the rest deferred)
-FAMILY_VERTEX_MISSED = 1  # the deferred vertex entries: full closest-feature search
-FAMILY_EDGE = 2  # edge pairs
+def entry_force_kernel(vertex: bool):
+    """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
+    entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
+    entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
+    the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
+    path needs far more registers: 242, sm_90). No register cap: with the feature hint, the H100
+    (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers
+    there, ptxas sm_90; 160 since vertex_side builds through side_of, still one 256-thread block
+    per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
+    80 and 0.915 at 64; the edge kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
+    (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
 
-
-def entry_force_kernel(family: int):
-    """The force kernel of one family of listed sub-contacts, `workers` threads each taking every
-    workers-th entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU
-    launch copies the struct arguments per thread, ~70 ns). Only that family's path is compiled in.
-
-    * FAMILY_VERTEX_HINTED: the screened vertex entries (below v_cap) whose closest feature on P
-      is last step's, as hinted_hit proves; an entry whose hint fails goes to hist_out.missed.
-      The full search (vertex_vs_polyhedron) is then compiled out of this kernel: ptxas sm_90
-      counts 128 registers against 160 with it (16 resident warps per SM instead of 8), and a GPU
-      warp no longer waits on one thread's search (a settled 1e4 pile misses 7 hints in 44,601
-      on the CPU).
-    * FAMILY_VERTEX_MISSED: the deferred entries, by the full search.
-    * FAMILY_EDGE: edge pairs (the entries from v_cap on), 242 registers.
-    No register cap: on the H100 (1e5-body settled pile, e49af4e) the edge kernel ran in 0.260 ms
-    uncapped against 0.302 at 128 and 0.457 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
-    names = {FAMILY_VERTEX_HINTED: "vertex_contact_forces", FAMILY_VERTEX_MISSED: "vertex_missed_forces",
-             FAMILY_EDGE: "edge_contact_forces"}
-
-    @wp.kernel(name=names[family])
+    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                      hist_out: History, workers: int):
         j = wp.tid()
-        if wp.static(family == FAMILY_VERTEX_HINTED):
-            n = wp.min(hist_out.used[2], hist_out.v_cap)
-        elif wp.static(family == FAMILY_VERTEX_MISSED):
-            n = wp.min(hist_out.missed_n[0], hist_out.v_cap)
-        else:
+        n = wp.min(hist_out.used[2], hist_out.v_cap)
+        if wp.static(not vertex):
             j = hist_out.v_cap + wp.tid()
             n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
         while j < n:
             e = j
-            if wp.static(family == FAMILY_VERTEX_HINTED):
+            if wp.static(vertex):
                 e = hist_out.screened[j]
-            elif wp.static(family == FAMILY_VERTEX_MISSED):
-                e = hist_out.missed[j]
             p = entry_pose(bodies, pairs, hist_out, e)
             prev = previous_entry(hist_in, hist_out, e)
             hint = NO_HINT
             if prev >= 0:
                 hint = hist_in.hint[prev]
-            if wp.static(family == FAMILY_VERTEX_HINTED):
-                v = vertex_side(geom, p, hist_out.feature[e])
-                q = vertex_point(geom, v)
-                h = hinted_hit(geom, v.sp, q, vertex_tol(geom, v), hint)
-                if h.kind < 0:
-                    hist_out.missed[wp.atomic_add(hist_out.missed_n, 0, 1)] = e
-                else:
-                    g = vertex_hit_contact(geom, v, q, h, law.blend)
-                    hist_out.hint[e] = g.hint
-                    add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
+            if wp.static(vertex):
+                g = vertex_feature(geom, p, hist_out.feature[e], law.blend, hint)
             else:
-                if wp.static(family == FAMILY_VERTEX_MISSED):
-                    g = vertex_feature(geom, p, hist_out.feature[e], law.blend, NO_HINT)
-                else:
-                    g = edge_feature(geom, p, hist_out.feature[e], law.blend, hint)
-                hist_out.hint[e] = g.hint
-                add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
+                g = edge_feature(geom, p, hist_out.feature[e], law.blend, hint)
+            hist_out.hint[e] = g.hint
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
             j += workers
 
     return entry_forces
 
 
-vertex_contact_forces = entry_force_kernel(FAMILY_VERTEX_HINTED)
-vertex_missed_forces = entry_force_kernel(FAMILY_VERTEX_MISSED)
-edge_contact_forces = entry_force_kernel(FAMILY_EDGE)
+vertex_contact_forces = entry_force_kernel(True)
+edge_contact_forces = entry_force_kernel(False)
 
 
 @wp.func

@@ -375,13 +375,12 @@ def reserve_edge_pairs(touching: SlotList, hist: History, errors: wp.array(dtype
 @wp.kernel
 def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: int):
     """Every step, before the edge-pair count: this step's side of the list gets the kept pairs'
-    edge-pair counts and stiffness sums zeroed, its edge family, screened and missed vertex entries
+    edge-pair counts and stiffness sums zeroed, its edge family and screened vertex entries
     emptied, no passing items."""
     i = wp.tid()
     if i == 0:
         hist.used[1] = 0
         hist.used[2] = 0
-        hist.missed_n[0] = 0
         work.passing.n[0] = 0
     while i < touching.n[0]:
         slot = touching.slot[i]
@@ -394,7 +393,7 @@ def clear_pair_sums(touching: SlotList, hist: History, work: EdgeWork, workers: 
 def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, hist: History, workers: int):
     """Every step: the vertex-family entries whose vertex is within the gap of the other body's
     bounding reach and of every one of its face planes (the first exits of
-    contact.vertex_feature) go to hist.screened; the rest cannot touch and get a zero spring.
+    contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
     The force kernel then runs on the screened entries alone (the screen drops a quarter of a
     dense pile's list, half of a bonded sheet's), so its GPU warps carry few threads that exit at
     once."""

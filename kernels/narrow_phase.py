@@ -302,7 +302,7 @@ def bounding_reach(g: ShapeGeometry, shape: int, gap: wp.float64) -> wp.float64:
 @wp.func
 def out_of_reach(g: ShapeGeometry, sv: int, sp: int, R_pv: wp.quatd, t_vp: wp.vec3d, gap: wp.float64) -> wp.uint64:
     """Bit k set (k < OUTSIDE_BITS) when vertex k of sv is farther from sp's centre than the
-    circumradius of P_sp plus gap (contact.vertex_feature's first test), in sv's frame."""
+    circumradius of P_sp plus gap (contact.vertex_sub_contact's first test), in sv's frame."""
     out = wp.uint64(0)
     v0 = g.vert_start[sv]
     c = -wp.quat_rotate(R_pv, t_vp)  # sp's centre in sv's frame
