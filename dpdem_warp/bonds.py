@@ -420,7 +420,10 @@ class BondPhase:
         self.law = law
         self.kernel = kb.BOND_KERNELS[(moment, False)]
         self.probe_kernel = kb.BOND_KERNELS[(moment, True)]
-        self.workers = loop_workers(dev)
+        # one thread per bond on a GPU: the 1e6 sheet ran 3.39e8 el-steps/s so (5f5be79, H200) and
+        # 2.96e8 with 8 blocks per SM looping over the bonds (together with the deferred vertex
+        # search of f306ba7, since reverted: benchmarks/results/h200_0646957_vs_5f5be79.json)
+        self.workers = loop_workers(dev, n_b)
 
         cap = int(log_capacity) if log_capacity is not None else max(1, min(P, 1 << 20))
         if cap < 1:

@@ -5,11 +5,15 @@ from __future__ import annotations
 import warp as wp
 
 
-def loop_workers(device) -> int:
-    """Threads of a looping launch: eight 256-thread blocks per SM fill a GPU; one thread on the
-    CPU, where every thread of a launch copies the kernel's struct arguments (~70 ns each)."""
+def loop_workers(device, items: int | None = None) -> int:
+    """Threads of a looping launch. On a GPU: `items` (one thread per item, for a count the host
+    knows), else eight 256-thread blocks per SM, enough to fill it whatever the count on the
+    device. One thread on the CPU, where every thread of a launch copies the kernel's struct
+    arguments (~70 ns each)."""
     d = wp.get_device(device)
-    return 8 * d.sm_count * 256 if d.is_cuda else 1
+    if not d.is_cuda:
+        return 1
+    return max(1, int(items)) if items is not None else 8 * d.sm_count * 256
 
 
 def launch_loop(kernel, capacity: int, args: list, device, workers: int, block_dim: int = 256) -> None:

@@ -11,7 +11,7 @@ import warp as wp
 from .collision import CollisionPipeline
 from .kernels import contact as kc
 from .kernels.integration import advance_step, integrate_bodies
-from .launching import launch_loop
+from .launching import launch_loop, loop_workers
 from .timestep import choose_time_step, contact_time_step
 
 
@@ -60,6 +60,9 @@ class Simulator:
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
         self.step_counter = wp.zeros(1, dtype=wp.int32, device=self.device)
+        # one thread per body on a GPU: 8 blocks per SM looping over the bodies took 43 µs against
+        # 37 µs at 1e4 and 1e5 bodies (H200, benchmarks/results/h200_0646957_vs_5f5be79.json)
+        self.integrate_workers = loop_workers(self.device, model.n_bodies)
         self.steps_done = 0
         self.use_graph = wp.get_device(self.device).is_cuda if use_graph is None else use_graph
         self.block_steps = max(2, 2 * (int(block_steps) // 2))  # even: the history buffers swap each step
@@ -93,7 +96,7 @@ class Simulator:
         """Advance the bodies one step with the forces and torques they hold (launch only)."""
         launch_loop(integrate_bodies, self.model.n_bodies,
                     [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors],
-                    self.device, self.collision.workers)
+                    self.device, self.integrate_workers)
 
     def step(self) -> None:
         """One step, launched directly (no graph); call check() to surface errors."""

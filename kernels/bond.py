@@ -144,9 +144,10 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
     """The bond kernel of one placement and output: ``extrapolate`` (the ``moment`` placement's
     corner check, module docstring) and ``diagnostics`` (per-point output into BondDiag, for
     BondPhase.probe) are compiled in or out, so the step's kernel carries neither the corner sums
-    of the other placement nor the probe's stores. `workers` threads each take every workers-th
-    bond: a fixed launch (capturable), one thread on the CPU, where every thread of a launch copies
-    the kernel's struct arguments."""
+    of the other placement nor the probe's stores (ptxas sm_90, moment: 208 registers and no
+    spills, against 255 and 124 B of spills with both compiled in). `workers` threads each take
+    every workers-th bond: one thread per bond on a GPU, one thread on the CPU, where every thread
+    of a launch copies the kernel's struct arguments (BondPhase.workers)."""
     tag = ("moment" if extrapolate else "corners") + ("_probe" if diagnostics else "")
 
     @wp.func(name=f"bond_step_{tag}")
