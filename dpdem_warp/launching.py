@@ -16,8 +16,8 @@ def loop_workers(device, items: int | None = None) -> int:
     return max(1, int(items)) if items is not None else 8 * d.sm_count * 256
 
 
-def launch_loop(kernel, capacity: int, args: list, device, workers: int, block_dim: int = 256) -> None:
+def launch_loop(kernel, capacity: int, args: list, device, workers: int) -> None:
     """Launch a looping kernel over at most `capacity` items: min(capacity, workers) threads, the
-    thread count passed as the kernel's last argument; block_dim: CUDA threads per block."""
+    thread count passed as the kernel's last argument."""
     w = max(1, min(int(capacity), workers))
-    wp.launch(kernel, w, [*args, w], device=device, block_dim=block_dim)
+    wp.launch(kernel, w, [*args, w], device=device)
