@@ -568,9 +568,9 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
 def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
-    entry: a fixed launch whatever the count (capturable), one thread on CPU (a CPU launch copies
-    the struct arguments per thread, ~70 ns). Only that family's path is compiled in (the edge
-    path needs far more registers: 242, sm_90). No register cap: with the feature hint, the H100
+    entry: a fixed launch whatever the count (capturable; one thread on the CPU,
+    launching.loop_workers). Only that family's path is compiled in (the edge path needs far
+    more registers: 242, sm_90). No register cap: with the feature hint, the H100
     (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers
     there, ptxas sm_90; 160 since vertex_side builds through side_of, still one 256-thread block
     per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at

@@ -90,14 +90,14 @@ def bit_walk_next(w: BitWalk) -> BitWalk:
 @wp.func
 def point_in_face(g: ShapeGeometry, shape: int, face: int, p: wp.vec3d, tol: wp.float64) -> bool:
     """True if p, projected along the face normal, lies in the closed face polygon (tol in m):
-    within tol outside every edge line, by the edges' precomputed inward normals."""
+    within tol outside every edge line, by the edges' precomputed inward normals (a negative tol:
+    at least |tol| inside every edge line)."""
     fi = g.face_start[shape] + face
     vs = g.face_vstart[fi]
-    inside = bool(True)
     for k in range(g.face_vcount[fi]):
         if wp.dot(p, g.face_edge_normal[vs + k]) - g.face_edge_offset[vs + k] < -tol:
-            inside = False
-    return inside
+            return False
+    return True
 
 
 @wp.func

@@ -131,7 +131,7 @@ def hint_of(h: VertexHit) -> int:
 @wp.func
 def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint: int) -> VertexHit:
     """The hinted feature (hint_of) as p's closest feature of shape's base polyhedron, if p lies
-    outside P, more than 4 tol from it, and inside that feature's Voronoi region by more than tol:
+    outside P, more than 4 tol from it, and inside that feature's Voronoi region by tol or more:
     then no other feature can be vertex_vs_polyhedron's answer (the regions are disjoint; the
     margin covers its tolerance), and the hit is what it would return (a vertex's point is the
     vertex itself, where the search gives a + 1·(b − a) from one of its edges). Else kind = -1.
@@ -151,12 +151,8 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
             return hit
         fi = g.face_start[shape] + f
         s = wp.dot(g.face_normal[fi], p) - g.face_offset[fi]
-        if s <= margin:
+        if s <= margin or not point_in_face(g, shape, f, p, -tol):
             return hit
-        vs = g.face_vstart[fi]
-        for k in range(g.face_vcount[fi]):
-            if wp.dot(p, g.face_edge_normal[vs + k]) - g.face_edge_offset[vs + k] <= tol:
-                return hit
         hit.sep = s
         hit.normal = g.face_normal[fi]
         hit.point = p - s * hit.normal
