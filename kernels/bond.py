@@ -18,13 +18,14 @@ forms the relative transform of body j to body i, and works in body i's frame:
   ``A_k`` summing to A this is ``2ζ sqrt(k m*)`` on the bond's axial (and shear) mode, so ζ is the
   damping ratio of the two-body pair.
 
-The points' forces and moments are summed in registers; four vec3 atomics per bond add them to
-the bodies. Failure is checked after the force (a point that fails this step stops carrying
-force from the next step): tension ``σ_f > σ_t``, else shear ``τ_f > c + max(−σ_f, 0) tan φ``.
-With ``extrapolate`` (the ``moment`` placement) and every point of the face intact, (σ_f, τ⃗_f)
-at point k is the area-weighted least-squares linear field of the points' (σ, τ⃗), evaluated at
-face corner k: ``σ_f = σ̄ + e_k·Σ A_l σ_l (p_l − c)`` with the per-point geometric vector
-``e_k = J⁺ (x_k − c)`` (J the face's second moment), likewise for τ⃗. Once a face has lost a point
+The points' forces and moments are summed in registers, then added to both bodies by atomics
+(summed over the warp per body first, accumulate.add_wrench). Failure is checked after the force
+(a point that fails this step stops carrying force from the next step): tension ``σ_f > σ_t``,
+else shear ``τ_f > c + max(−σ_f, 0) tan φ``. With ``extrapolate`` (the ``moment`` placement)
+and every point of the face intact, (σ_f, τ⃗_f) at point k is the area-weighted least-squares
+linear field of the points' (σ, τ⃗), evaluated at face corner k:
+``σ_f = σ̄ + e_k·Σ A_l σ_l (p_l − c)`` with the per-point geometric vector ``e_k = J⁺ (x_k − c)``
+(J the face's second moment), likewise for τ⃗. Once a face has lost a point
 the remaining points are checked at their own position. Each failure is appended to a
 fixed-capacity log (atomic slot counter; the host raises if the counter passed the capacity).
 
@@ -35,6 +36,7 @@ but cannot create a strain at rest (d_k is exactly zero when q_rel = 1 and δ = 
 """
 import warp as wp
 
+from .accumulate import add_wrench
 from .broad_phase import ContactHandover
 from .contact import FLAG_DYNAMIC, Bodies
 from .geometry import F0, F1, HALF
@@ -228,10 +230,8 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
             diag.normal[b] = wp.quat_rotate(qi, nb)
 
         fw = wp.quat_rotate(qi, f_sum)
-        wp.atomic_add(bodies.f, i, fw)
-        wp.atomic_add(bodies.t, i, wp.quat_rotate(qi, t_i))
-        wp.atomic_add(bodies.f, j, -fw)
-        wp.atomic_add(bodies.t, j, -(wp.quat_rotate(qi, t_j) + wp.cross(xi - xj, fw)))
+        add_wrench(bodies.f, bodies.t, i, fw, wp.quat_rotate(qi, t_i))
+        add_wrench(bodies.f, bodies.t, j, -fw, -(wp.quat_rotate(qi, t_j) + wp.cross(xi - xj, fw)))
 
         full = (1 << npt) - 1
         use_field = wp.static(extrapolate) and mask == full

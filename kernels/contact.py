@@ -21,6 +21,7 @@ first, as a hint (narrow_phase.hinted_hit).
 """
 import warp as wp
 
+from .accumulate import add_scalar, add_wrench
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
 from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
@@ -537,10 +538,11 @@ def entry_pose(bodies: Bodies, pairs: PairList, hist: History, e: int) -> PairPo
 @wp.func
 def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry, hist_in: History,
                     hist_out: History, e: int, prev: int):
-    """Sub-contact g of pool entry e, if it touches: its force and torque on both bodies by atomics,
-    its spring δ_s into the entry (from last step's entry prev, previous_entry; zero if it does not
-    touch: the vertex family is kept over steps), its stiffness into the pair's sum. The elastic
-    part is −∇(w φ): w times the Hertz force plus φ times minus the weight's gradient."""
+    """Sub-contact g of pool entry e, if it touches: its force and torque on both bodies by atomics
+    (summed over the warp per body first, accumulate.add_wrench), its spring δ_s into the entry
+    (from last step's entry prev, previous_entry; zero if it does not touch: the vertex family is
+    kept over steps), its stiffness into the pair's sum. The elastic part is −∇(w φ): w times the
+    Hertz force plus φ times minus the weight's gradient."""
     if g.valid == 0:
         hist_out.slip[e] = wp.vec3d(F0, F0, F0)
         return
@@ -557,12 +559,10 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     sf = hertz_force(law, mp, m_eff, hist_in.stiff[slot], g, v_rel, slip_old)
     f = sf.f_visc + sf.f_el * g.n
     phi = TWO_FIFTHS * sf.f_el * g.delta / g.weight  # unweighted Hertz energy 2/5 k_n δ^2.5
-    wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)
-    wp.atomic_add(bodies.t, p.b, wp.cross(rb, f) - phi * g.dw_tb)
-    wp.atomic_add(bodies.f, p.a, -f - phi * g.dw_xa)
-    wp.atomic_add(bodies.t, p.a, -wp.cross(ra, f) - phi * g.dw_ta)
+    add_wrench(bodies.f, bodies.t, p.b, f - phi * g.dw_xb, wp.cross(rb, f) - phi * g.dw_tb)
+    add_wrench(bodies.f, bodies.t, p.a, -f - phi * g.dw_xa, -wp.cross(ra, f) - phi * g.dw_ta)
     hist_out.slip[e] = sf.slip
-    wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
+    add_scalar(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
 def entry_force_kernel(vertex: bool):
@@ -572,8 +572,8 @@ def entry_force_kernel(vertex: bool):
     launching.loop_workers). Only that family's path is compiled in (the edge path needs far
     more registers: 242, sm_90). No register cap: with the feature hint, the H100
     (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers
-    there, ptxas sm_90; 160 since vertex_side builds through side_of, still one 256-thread block
-    per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
+    there, ptxas sm_90; 162 now, with vertex_side built through side_of and the aggregated
+    adds, still one 256-thread block per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
     80 and 0.915 at 64; the edge kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
 

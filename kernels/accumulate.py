@@ -1,0 +1,78 @@
+"""Accumulation of forces and torques into per-body sums, aggregated over a GPU warp.
+
+The contact and bond kernels add each sub-contact's (or bond's) force and torque to both of its
+bodies. Neighbouring threads of a warp mostly work for the same pair, so most of a warp's atomics
+land on a few bodies. ``add_wrench`` first sums, across the threads of the warp that are active
+at the call, the contributions that name the same body (``__match_any_sync``, then shuffles in
+lane order), and one thread per body issues the six float64 atomics. On the CPU (one looping
+thread) it is a plain in-order add, so CPU results are unchanged and reproducible.
+
+The sums are a different association of the same terms than one atomic per thread; on CUDA the
+atomics' order already varies run to run (WARP-NOTES.md), so nothing reproducible is lost.
+"""
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+_ADD_WRENCH = """
+#if defined(__CUDA_ARCH__)
+    const unsigned int active = __activemask();
+    const unsigned int peers = __match_any_sync(active, body);
+    double s[6] = {force.c[0], force.c[1], force.c[2], torque.c[0], torque.c[1], torque.c[2]};
+    double acc[6] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0};
+    unsigned int rest = peers;
+    while (rest) {
+        const int src = __ffs(rest) - 1;
+        rest &= rest - 1;
+        for (int c = 0; c < 6; ++c)
+            acc[c] += __shfl_sync(peers, s[c], src);
+    }
+    if ((threadIdx.x & 31) == __ffs(peers) - 1) {
+        wp::vec_t<3, double>& fb = wp::index(f, body);
+        wp::vec_t<3, double>& tb = wp::index(t, body);
+        for (int c = 0; c < 3; ++c) {
+            atomicAdd(&fb.c[c], acc[c]);
+            atomicAdd(&tb.c[c], acc[c + 3]);
+        }
+    }
+#else
+    wp::vec_t<3, double>& fb = wp::index(f, body);
+    wp::vec_t<3, double>& tb = wp::index(t, body);
+    for (int c = 0; c < 3; ++c) {
+        fb.c[c] += force.c[c];
+        tb.c[c] += torque.c[c];
+    }
+#endif
+"""
+
+
+@wp.func_native(_ADD_WRENCH)
+def add_wrench(f: wp.array(dtype=wp.vec3d), t: wp.array(dtype=wp.vec3d), body: int, force: wp.vec3d,
+               torque: wp.vec3d):
+    """f[body] += force, t[body] += torque [N, N m], summed over the warp's threads per body first."""
+    ...
+
+
+_ADD_SCALAR = """
+#if defined(__CUDA_ARCH__)
+    const unsigned int active = __activemask();
+    const unsigned int peers = __match_any_sync(active, index);
+    double acc = 0.0;
+    unsigned int rest = peers;
+    while (rest) {
+        const int src = __ffs(rest) - 1;
+        rest &= rest - 1;
+        acc += __shfl_sync(peers, value, src);
+    }
+    if ((threadIdx.x & 31) == __ffs(peers) - 1)
+        atomicAdd(&wp::index(a, index), acc);
+#else
+    wp::index(a, index) += value;
+#endif
+"""
+
+
+@wp.func_native(_ADD_SCALAR)
+def add_scalar(a: wp.array(dtype=wp.float64), index: int, value: wp.float64):
+    """a[index] += value, summed over the warp's threads per index first."""
+    ...
