@@ -4,8 +4,12 @@ The contact and bond kernels add each sub-contact's (or bond's) force and torque
 bodies. Neighbouring threads of a warp mostly work for the same pair, so most of a warp's atomics
 land on a few bodies. ``add_wrench`` first sums, across the threads of the warp that are active
 at the call, the contributions that name the same body (``__match_any_sync``, then shuffles in
-lane order), and one thread per body issues the six float64 atomics. On the CPU (one looping
-thread) it is a plain in-order add, so CPU results are unchanged and reproducible.
+lane order), and one thread per body issues the six float64 atomics. On the CPU, where Warp runs
+a launch's threads one after another, it is a plain add in thread order, as wp.atomic_add is
+there: CPU results are unchanged and reproducible.
+
+The two snippets share their grouping code (match, shuffle loop, leader) but not their types; it
+is kept written out in each, as it ran on the H100, rather than generated from one template.
 
 The sums are a different association of the same terms than one atomic per thread; on CUDA the
 atomics' order already varies run to run (WARP-NOTES.md), so nothing reproducible is lost.

@@ -569,12 +569,11 @@ def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
     entry: a fixed launch whatever the count (capturable; one thread on the CPU,
-    launching.loop_workers). Only that family's path is compiled in (the edge path needs far
-    more registers: 242, sm_90). No register cap: with the feature hint, the H100
-    (1e5-body settled pile, e49af4e) ran the vertex kernel in 0.661 ms uncapped (154 registers
-    there, ptxas sm_90; 162 now, with vertex_side built through side_of and the aggregated
-    adds, still one 256-thread block per SM) against 0.690 at 128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at
-    80 and 0.915 at 64; the edge kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
+    launching.loop_workers). Only that family's path is compiled in (ptxas sm_90: vertex 162
+    registers, edge 242). No register cap: with the feature hint, the H100 (1e5-body settled
+    pile, e49af4e, 154 registers then) ran the vertex kernel in 0.661 ms uncapped against 0.690 at
+    128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at 80 and 0.915 at 64; the edge
+    kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
 
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")

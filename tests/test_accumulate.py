@@ -32,6 +32,8 @@ def scatter(body: wp.array(dtype=wp.int32), force: wp.array(dtype=wp.vec3d), tor
 @pytest.mark.parametrize("pattern", ["runs", "distinct", "few"])
 @pytest.mark.parametrize("workers", [N_ITEMS, 333])
 def test_aggregated_adds_sum_every_contribution(device, pattern, workers):
+    if not wp.get_device(device).is_cuda and workers != N_ITEMS:
+        pytest.skip("the CPU launch is one looping thread whatever the GPU thread count")
     rng = np.random.default_rng(3)
     n_bodies = 400
     if pattern == "runs":  # runs of 1..8 items per body, as a pair's entries
@@ -48,7 +50,7 @@ def test_aggregated_adds_sum_every_contribution(device, pattern, workers):
     s = wp.zeros(n_bodies, dtype=wp.float64, device=device)
     f0 = f.numpy().copy()
     arr = lambda a, dt: wp.array(a, dtype=dt, device=device)
-    w = workers if wp.get_device(device).is_cuda else 1
+    w = workers if wp.get_device(device).is_cuda else 1  # launching.loop_workers
     wp.launch(scatter, w, [arr(body.astype(np.int32), wp.int32), arr(force, wp.vec3d), arr(torque, wp.vec3d),
                            arr(take, wp.int32), f, t, s, w], device=device)
     m = take != 0
