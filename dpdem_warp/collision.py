@@ -10,7 +10,7 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, clear_pair_sums, count_edge_pairs, keep_vertex_list,
+from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list,
                                          list_sub_contacts, reserve_edge_pairs, screen_vertex_entries,
                                          write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
@@ -106,6 +106,8 @@ class CollisionPipeline:
         for name, dtype in (("slot", wp.int32), ("edge", wp.int32), ("passed", wp.uint64), ("offset", wp.int32)):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=dtype, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
+        self.edge_work.item_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+        self.edge_work.item_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.passing = SlotList()
         self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
@@ -234,9 +236,8 @@ class CollisionPipeline:
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
-        launch(clear_pair_sums, pairs, [self.touching, h_out, work])
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
-        launch(reserve_edge_pairs, pairs, [self.touching, h_out, self.errors])
+        launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
@@ -272,6 +273,7 @@ class CollisionPipeline:
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
         # the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
-        # B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
+        # B's candidate bits and the item range), the bonds' slots, the reference poses and bounds
+        # of the motion check
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
-                   + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 16 + self.handover.bond_slot.shape[0] * 4 + n * 120)
