@@ -248,19 +248,22 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
             m_t = t1 - wp.outer(t0, cen)
         new_mask = mask
         lost = int(0)
-        # second pass: the point stresses are recomputed (cheaper on a GPU than keeping them in a
-        # dynamically indexed local array, which lives in local memory)
+        # second pass: the stresses checked, from the linear field or, without it, the point's own
+        # (recomputed: cheaper on a GPU than keeping them in a dynamically indexed local array,
+        # which lives in local memory)
         for k in range(npt):
             bit = 1 << k
             if (mask & bit) != 0:
-                p = wp.vec3d(B.point[p0 + k])
-                ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
-                sf = ps.sigma
-                tf = wp.length(ps.tau)
+                sf = F0
+                tf = F0
                 if use_field:
                     e = wp.vec3d(B.extrap[p0 + k])
                     sf = s_bar + wp.dot(e, m_s)
                     tf = wp.length(t_bar + m_t * e)
+                else:
+                    own = point_stress(law, wp.vec3d(B.point[p0 + k]), delta, qv, qw2, nb, inv_lc)
+                    sf = own.sigma
+                    tf = wp.length(own.tau)
                 if wp.static(diagnostics):
                     diag.sigma_f[p0 + k] = sf
                     diag.tau_f[p0 + k] = tf
@@ -275,6 +278,8 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
                     B.point_state[p0 + k] = mode
                     slot = wp.atomic_add(log.count, 0, 1)
                     if slot < log.capacity:
+                        p = wp.vec3d(B.point[p0 + k])
+                        ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
                         ak = wp.float64(B.area[p0 + k])
                         log.step[slot] = step[0]
                         log.bond[slot] = b
