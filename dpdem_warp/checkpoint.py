@@ -31,7 +31,7 @@ import numpy as np
 import warp as wp
 
 FORMAT = "dpdem_warp.checkpoint"
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2  # 2: the edge-pair work list holds each pair's item range (contact/edge_work/item_*)
 
 
 class CheckpointError(RuntimeError):
@@ -122,9 +122,10 @@ def load_checkpoint(path) -> Checkpoint:
     with f:
         if f.attrs.get("format") != FORMAT:
             raise CheckpointError(f"'{path}' is not a dpdem_warp checkpoint")
-        if int(f.attrs["format_version"]) > FORMAT_VERSION:
-            raise CheckpointError(f"'{path}' has format version {f.attrs['format_version']}, newer than "
-                                  f"this code ({FORMAT_VERSION})")
+        if int(f.attrs["format_version"]) != FORMAT_VERSION:
+            age = "newer" if int(f.attrs["format_version"]) > FORMAT_VERSION else "older"
+            raise CheckpointError(f"'{path}' has format version {f.attrs['format_version']}, {age} than "
+                                  f"this code's ({FORMAT_VERSION}): restart it with the version that wrote it")
         arrays = {}
         f["arrays"].visititems(lambda n, o: arrays.__setitem__(n, o[()]) if isinstance(o, h5py.Dataset) else None)
         scalars = {k: _py(v) for k, v in f["scalars"].attrs.items()}

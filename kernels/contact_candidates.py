@@ -99,8 +99,8 @@ def write_entry(hist: History, e: int, slot: int, k: int):
 @wp.struct
 class EdgeWork:
     """Work list of the edge-pair listing: one item per (pair, candidate edge of A), so that the
-    edge_vs_edge tests of a pair are spread over threads; near_b holds per pair slot the candidate
-    edges of B (bits, edges < EDGE_BITS) and the pair's items, item_start[slot] + [0, item_count[slot])."""
+    edge_vs_edge tests of a pair are spread over threads. Per pair slot, near_b holds the
+    candidate edges of B (bits, edges < EDGE_BITS) and item_start, item_count its items (contiguous)."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A

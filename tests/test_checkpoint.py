@@ -6,8 +6,8 @@ import h5py
 import numpy as np
 import pytest
 
-from dpdem_warp.checkpoint import (CheckpointError, load_checkpoint, restore_checkpoint, save_checkpoint,
-                                   scene_hash)
+from dpdem_warp.checkpoint import (FORMAT_VERSION, CheckpointError, load_checkpoint, restore_checkpoint,
+                                   save_checkpoint, scene_hash)
 from dpdem_warp.runner import build_simulator
 from dpdem_warp.scene import load_scene, parse_scene
 
@@ -84,6 +84,12 @@ def test_refuses_other_scene_dt_and_garbage(cfg, tmp_path):
         load_checkpoint(tmp_path / "other.h5")
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.h5")
+    # another format version (2 added the edge-pair item ranges): refused by name, either way
+    for version, age in ((FORMAT_VERSION - 1, "older"), (FORMAT_VERSION + 1, "newer")):
+        with h5py.File(tmp_path / "ck.h5", "r+") as f:
+            f.attrs["format_version"] = version
+        with pytest.raises(CheckpointError, match=f"format version {version}, {age}"):
+            load_checkpoint(tmp_path / "ck.h5")
 
 
 class _CountingPhase:
