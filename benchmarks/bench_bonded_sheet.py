@@ -39,7 +39,8 @@ from dpdem_warp.sheet import hex_sheet, square_sheet
 from dpdem_warp.simulator import Simulator
 
 
-def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0):
+def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0,
+          precision: str = "float64"):
     t0 = time.perf_counter()
     side = math.sqrt(n)
     if mesh == "hex":
@@ -60,7 +61,7 @@ def build(n: int, device: str, mesh: str, order: str, placement: str, broken: fl
     t_b = time.perf_counter() - t0
     t0 = time.perf_counter()
     model, state = b.finalize(device)
-    phase = bonds.finalize(model)
+    phase = bonds.finalize(model, precision=precision)
     rng = np.random.default_rng(seed + 1)
     if broken > 0:
         gone = rng.random(bonds.n_bonds) < broken
@@ -94,8 +95,8 @@ def graph_of(fn, steps: int, device):
     return lambda: wp.capture_launch(g)
 
 
-def bench_one(n: int, args, order: str) -> dict:
-    s = build(n, args.device, args.mesh, order, args.placement, args.broken)
+def bench_one(n: int, args, order: str, precision: str) -> dict:
+    s = build(n, args.device, args.mesh, order, args.placement, args.broken, precision=precision)
     model, state, phase = s["model"], s["state"], s["phase"]
     sim = Simulator(model, state, dt_factor=0.5, phases=[phase], use_graph=args.graph, block_steps=args.block,
                     max_pairs_per_body=args.max_pairs)
@@ -113,7 +114,7 @@ def bench_one(n: int, args, order: str) -> dict:
         phase.drain()
     wp.synchronize_device(dev)
     t_step = (time.perf_counter() - t0) / (blocks * args.block)
-    out = dict(order=order, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,
+    out = dict(order=order, precision=precision, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,
                pre_broken_bonds=int(phase.n_bonds - (phase.arrays.intact.numpy()[: phase.n_bonds] > 0).sum()),
                dt=sim.dt, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
                build_s=s["build_s"], broken_during_run=phase.broken_counts())
@@ -164,6 +165,8 @@ def main(argv=None):
     p.add_argument("--device", default=None, help="warp device (default: cuda:0 if present, else cpu)")
     p.add_argument("--mesh", default="hex", choices=["hex", "square"])
     p.add_argument("--placement", default="moment", choices=["moment", "corners"])
+    p.add_argument("--precision", nargs="+", default=["float64"], choices=["float64", "mixed"],
+                   help="bond kernel precision(s), each run in turn (BondSet.finalize)")
     p.add_argument("--steps", type=int, default=None, help="timed steps (default 200 CPU, 2000 CUDA)")
     p.add_argument("--block", type=int, default=50, help="steps per captured block (even)")
     p.add_argument("--broken", type=float, default=0.05, help="fraction of bonds broken before the run")
@@ -189,25 +192,26 @@ def main(argv=None):
                              radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
                results=results)
     for n in args.sizes:
-        for order in (["morton", "random"] if args.random and n <= args.random_max else ["morton"]):
-            r = bench_one(int(n), args, order)
+        for order, precision in [(o, pr) for o in (["morton", "random"] if args.random and n <= args.random_max
+                                                   else ["morton"]) for pr in args.precision]:
+            r = bench_one(int(n), args, order, precision)
             results.append(r)
             tmp = f"{args.json}.tmp"  # rewritten after every run, write-then-rename: a crash keeps what was measured
             with open(tmp, "w") as fh:
                 json.dump(out, fh, indent=1)
             os.replace(tmp, args.json)
-            print(f"{order:7s} N={r['elements']:>9d} bonds={r['bonds']:>9d} pts={r['bond_points']:>9d} "
+            print(f"{order:7s} {precision:7s} N={r['elements']:>9d} bonds={r['bonds']:>9d} pts={r['bond_points']:>9d} "
                   f"step={r['step_s'] * 1e3:9.4f} ms  {r['element_steps_per_s']:.3e} el-steps/s  "
                   f"{r['bond_point_steps_per_s']:.3e} pt-steps/s", flush=True)
     print()
-    hdr = f"{'order':7s} {'elements':>9s} {'step [ms]':>10s} {'el-steps/s':>11s} {'pt-steps/s':>11s} " \
+    hdr = f"{'order':7s} {'precision':9s} {'elements':>9s} {'step [ms]':>10s} {'el-steps/s':>11s} {'pt-steps/s':>11s} " \
           f"{'bonds-only el/s':>15s} " + " ".join(f"{k:>10s}" for k in
                                                   ("zero", "pairchk", "contact", "list*", "bonds", "integr",
                                                    "rebuild*")) + f" {'lists/step':>10s}"
     print(hdr)
     for r in results:
         sp = r.get("split_s", {})
-        line = (f"{r['order']:7s} {r['elements']:>9d} {r['step_s'] * 1e3:10.4f} {r['element_steps_per_s']:11.3e} "
+        line = (f"{r['order']:7s} {r['precision']:9s} {r['elements']:>9d} {r['step_s'] * 1e3:10.4f} {r['element_steps_per_s']:11.3e} "
                 f"{r['bond_point_steps_per_s']:11.3e} "
                 f"{r.get('bond_phase_alone', {}).get('element_steps_per_s', float('nan')):15.3e} ")
         line += " ".join(f"{sp.get(k, float('nan')) * 1e3:10.4f}" for k in
@@ -216,14 +220,15 @@ def main(argv=None):
     print("phase columns: ms per step (list*: one sub-contact listing, done at each rebuild or when a body moved half "
           "the list margin; rebuild*: one pair-list rebuild, done every 20 steps or on a skin trigger)")
     for n in args.sizes:
-        rs = {r["order"]: r for r in results if r["elements"] and abs(r["elements"] - n) < 0.05 * n}
+        rs = {r["order"]: r for r in results if r["elements"] and abs(r["elements"] - n) < 0.05 * n
+              and r["precision"] == args.precision[0]}
         if "random" in rs and "morton" in rs:
             print(f"N≈{int(n)}: Morton order is {rs['random']['step_s'] / rs['morton']['step_s']:.2f}× faster "
                   f"than random order (full step)")
     for r in results:
         for key in ("contact_kernels_s", "list_kernels_s"):
             for name, t in r.get(key, {}).items():
-                print(f"{r['order']:7s} {r['elements']:>9d} {key[:-10]} kernel {name}: {1e3 * t:.4f} ms")
+                print(f"{r['order']:7s} {r['precision']:7s} {r['elements']:>9d} {key[:-10]} kernel {name}: {1e3 * t:.4f} ms")
     print(f"wrote {args.json}")
     return out
 

@@ -1,12 +1,14 @@
 """Bond strain precision against speed (SPEC §7): the representations a bonded step could use,
 measured on a level-ice sheet moved far from the origin. A study, not a test: the product uses
-`f64` (kernels/bond.py), and tests/test_bonds.py pins its rigid-motion strain below 1e-9.
+`f64` by default and offers `mixed` (kernels/bond.py), and tests/test_bonds.py pins the
+rigid-motion strain of both below 1e-9.
 
 Options, each giving every bond point's relative displacement d = p_j − p_i (body-i frame) and
 its strains ε_n = d·n / L_c, ε_t = |d − (d·n) n| / L_c with the bisector normal n:
   f64        poses float64, the relative transform of the bond (q_rel = q_i⁻¹ q_j q_ji,
              δ = R_iᵀ(x_j − x_i) + R_iᵀ R_j t_ji) and the points in float64: the product;
-  mixed      poses float64, q_rel and δ formed in float64, then the per-point work in float32;
+  mixed      poses float64, q_rel and δ formed in float64, then the per-point work in float32
+             (the product's `precision="mixed"`, BondSet.finalize);
   f32-rel    poses stored in float32, the same relative transform in float32;
   f32-world  poses stored in float32, each point carried to the world by both bodies
              (x + R p) and the two world points differenced (the naive form).
@@ -51,13 +53,14 @@ def strain_kernel(option: str):
     f64 = option == "f64"
     mixed = option == "mixed"
     world = option == "f32-world"
+    law64, law32 = kb.POINT_LAW[False], kb.POINT_LAW[True]
 
     @wp.kernel(module="unique")
     def bond_strains(x64: wp.array(dtype=wp.vec3d), q64: wp.array(dtype=wp.quatd), x32: wp.array(dtype=wp.vec3f),
                      q32: wp.array(dtype=wp.quatf), body: wp.array(dtype=wp.vec2i), q_ji: wp.array(dtype=wp.quatd),
                      t_ji: wp.array(dtype=wp.vec3d), normal: wp.array(dtype=wp.vec3f),
                      inv_lc: wp.array(dtype=wp.float32), pstart: wp.array(dtype=wp.int32),
-                     point: wp.array(dtype=wp.vec3f), unit: kb.BondLaw, out: wp.array(dtype=wp.vec2d)):
+                     point: wp.array(dtype=wp.vec3f), out: wp.array(dtype=wp.vec2d)):
         b = wp.tid()
         i = body[b][0]
         j = body[b][1]
@@ -72,9 +75,10 @@ def strain_kernel(option: str):
             n0 = wp.vec3d(normal[b])
             nb = wp.normalize(n0 + wp.quat_rotate(q_rel, n0))
             il = wp.float64(inv_lc[b])
+            one = wp.float64(1.0)
             for k in range(pstart[b + 1] - p0):  # the product's point law, with D11 = D22 = 1: σ = ε_n
-                ps = kb.point_stress(unit, wp.vec3d(point[p0 + k]), delta, qv, qw2, nb, il)
-                out[p0 + k] = wp.vec2d(ps.sigma, wp.length(ps.tau))
+                d, s, tau = law64(one, one, wp.vec3d(point[p0 + k]), delta, qv, qw2, nb, il)
+                out[p0 + k] = wp.vec2d(s, wp.length(tau))
         else:
             q_rel = wp.quatf()
             delta = wp.vec3f()
@@ -98,16 +102,16 @@ def strain_kernel(option: str):
             il = inv_lc[b]
             for k in range(pstart[b + 1] - p0):
                 p = point[p0 + k]
-                d = wp.vec3f()
                 if wp.static(world):
                     pw_i = x32[i] + wp.quat_rotate(qi, p)
                     pw_j = x32[j] + wp.quat_rotate(qj, wp.quat_rotate(qji, p) + tji)
                     d = wp.quat_rotate_inv(qi, pw_j - pw_i)
-                else:
-                    c1 = wp.cross(qv, p)
-                    d = delta + qw2 * c1 + wp.float32(2.0) * wp.cross(qv, c1)
-                dn = wp.dot(d, nb)
-                out[p0 + k] = wp.vec2d(wp.float64(dn * il), wp.float64(wp.length(d - dn * nb) * il))
+                    dn = wp.dot(d, nb)
+                    out[p0 + k] = wp.vec2d(wp.float64(dn * il), wp.float64(wp.length(d - dn * nb) * il))
+                else:  # the product's float32 point law (its `mixed` precision)
+                    one = wp.float32(1.0)
+                    d, s, tau = law32(one, one, p, delta, qv, qw2, nb, il)
+                    out[p0 + k] = wp.vec2d(wp.float64(s), wp.float64(wp.length(tau)))
 
     return bond_strains
 
@@ -127,8 +131,6 @@ class Sheet:
         self.centre = self.x0.mean(axis=0)
         a = self.phase.arrays
         self.bond_args = [a.body, a.q_ji, a.t_ji, a.normal, a.inv_lc, a.pstart, a.point]
-        self.unit = kb.BondLaw()  # D11 = D22 = 1: the product's point law gives the strains
-        self.unit.d11 = self.unit.d22 = 1.0
         self.out = wp.zeros(self.phase.n_points, dtype=wp.vec2d, device=device)
         self.poses = [wp.zeros(self.n_bodies, dtype=t, device=device) for t in (wp.vec3d, wp.quatd, wp.vec3f, wp.quatf)]
 
@@ -145,7 +147,7 @@ class Sheet:
             a.assign(v)
 
     def launch(self, option: str):
-        wp.launch(KERNELS[option], self.phase.n_bonds, [*self.poses, *self.bond_args, self.unit, self.out], device=self.device)
+        wp.launch(KERNELS[option], self.phase.n_bonds, [*self.poses, *self.bond_args, self.out], device=self.device)
 
     def strains(self, option: str) -> np.ndarray:
         self.launch(option)

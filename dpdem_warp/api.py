@@ -200,17 +200,21 @@ class Scene:
     # ---------------------------------------------------------------- ice
 
     def add_sheet(self, tessellation, material, radius: float, bonds=None, placement: str = "moment",
-                  velocity=(0.0, 0.0, 0.0), kind="dynamic", name: str = "ice") -> list[int]:
+                  velocity=(0.0, 0.0, 0.0), kind="dynamic", name: str = "ice",
+                  bond_precision: str = "float64") -> list[int]:
         """One body per cell of a SheetTessellation (dpdem_warp.sheet: square_sheet, hex_sheet,
         voronoi_sheet), each the cell extruded over the sheet's thickness and dilated by ``radius``
         [m] (dpdem_warp.ice_sheet.add_sheet: identical cells share a shape, bodies in Morton order).
         ``bonds``: a dpdem_warp.bonds.BondMaterial bonds every shared face (``placement``
-        'moment' or 'corners', SPEC §4); the BondPhase is attached at build time (one bonded
-        sheet per scene). kind: one kind for all cells or a list per cell. Returns body ids in
-        cell order."""
+        'moment' or 'corners', SPEC §4; ``bond_precision`` 'float64' or 'mixed', see
+        BondSet.finalize); the BondPhase is attached at build time (one bonded sheet per scene).
+        kind: one kind for all cells or a list per cell. Returns body ids in cell order."""
         from .ice_sheet import add_sheet
+        from .kernels.bond import PRECISIONS
 
         _check(radius >= 0, f"add_sheet: radius={radius} m must be >= 0")
+        _check(bond_precision in PRECISIONS,
+               f"add_sheet: bond_precision={bond_precision!r} must be one of {PRECISIONS}")
         els = add_sheet(self.builder, tessellation, radius, self._mat(material), kind=kind, name_prefix=name)
         ids = [int(i) for i in els.body_ids]
         if any(v != 0 for v in velocity):
@@ -224,14 +228,14 @@ class Scene:
             _check(not any(isinstance(f, _BondFactory) for f in self._phase_factories),
                    "add_sheet: one bonded sheet per scene (dpdem_warp.bonds holds one BondSet per model)")
             self._phase_factories.append(_BondFactory(BondSet.from_sheet(self.builder, tessellation, els.body_ids,
-                                                                          bonds, placement)))
+                                                                          bonds, placement), bond_precision))
         self._record("add_sheet", kind_of_sheet=tessellation.kind, cells=len(tessellation.cells),
                      thickness=tessellation.thickness, z_bottom=tessellation.z_bottom, seed=tessellation.seed,
                      material=material, radius=radius, velocity=velocity, name=name,
                      bonds=None if bonds is None else {k: getattr(bonds, k) for k in
                                                        ("young", "poisson", "sigma_t", "cohesion",
                                                         "friction_angle_deg", "damping_ratio")},
-                     placement=placement)
+                     placement=placement, bond_precision=bond_precision)
         return ids
 
     def add_floe_field(self, material, region, thickness: float, sizes: PowerLaw = PowerLaw(2.0, 8.0, 2.0),
@@ -342,11 +346,11 @@ class _BondFactory:
 
     __name__ = "bonds"
 
-    def __init__(self, bondset):
-        self.bondset = bondset
+    def __init__(self, bondset, precision: str):
+        self.bondset, self.precision = bondset, precision
 
     def __call__(self, model, state):
-        return self.bondset.finalize(model)
+        return self.bondset.finalize(model, precision=self.precision)
 
 
 def _rsa(R: np.ndarray, region, rng, batch: int | None = None, tries: int = 400) -> np.ndarray:

@@ -363,24 +363,29 @@ class BondSet:
         z = 2.0 * self.material.damping_ratio
         return float((math.sqrt(1.0 + z * z) - z) / math.sqrt(lam.max()))
 
-    def finalize(self, model, log_capacity: int | None = None) -> "BondPhase":
+    def finalize(self, model, log_capacity: int | None = None, precision: str = "float64") -> "BondPhase":
         """Upload to the model's device, put ``bond_adjacency`` and ``bond_intact`` into
         model.extras (before the Simulator is built) and return the BondPhase.
 
         log_capacity: breakage-log entries the device holds between two drains (default
-        min(n_points, 2^20)); more failures than that between drains raise BondLogOverflow."""
+        min(n_points, 2^20)); more failures than that between drains raise BondLogOverflow.
+        precision: the bond kernel's per-point arithmetic, 'float64' or 'mixed' (float32 after
+        the bond's relative transform was formed in float64: the rigid-motion strain of float64,
+        5.6e-8 relative error on a strain, benchmarks/bench_precision.py)."""
+        if precision not in kb.PRECISIONS:
+            raise BondError(f"precision={precision!r} must be one of {kb.PRECISIONS}")
         if model.n_bodies != self.n_bodies:
             raise BondError(f"model has {model.n_bodies} bodies, the bonds were built for {self.n_bodies}")
         if "bond_adjacency" in model.extras:
             raise BondError("model.extras already holds bonds (one BondSet per model)")
-        return BondPhase(self, model, log_capacity)
+        return BondPhase(self, model, log_capacity, precision)
 
 
 class BondPhase:
     """Device bonds of one model: force, damping and failure each step (``apply``), the stable time
     step (``time_step_limit``), checkpoint arrays, the breakage log and broken counts."""
 
-    def __init__(self, bonds: BondSet, model, log_capacity: int | None = None):
+    def __init__(self, bonds: BondSet, model, log_capacity: int | None = None, precision: str = "float64"):
         self.bonds, self.model = bonds, model
         dev = model.device
         self.device = dev
@@ -418,8 +423,10 @@ class BondPhase:
         law.sigma_t, law.cohesion, law.tan_phi = mat.sigma_t, mat.cohesion, mat.tan_phi
         law.damped = int(mat.damping_ratio > 0)
         self.law = law
-        self.kernel = kb.BOND_KERNELS[(moment, False)]
-        self.probe_kernel = kb.BOND_KERNELS[(moment, True)]
+        self.precision = precision
+        mixed = precision == "mixed"
+        self.kernel = kb.BOND_KERNELS[(moment, False, mixed)]
+        self.probe_kernel = kb.BOND_KERNELS[(moment, True, mixed)]
         # one thread per bond on a GPU: the 1e6 sheet ran 3.39e8 el-steps/s so (5f5be79, H200) and
         # 2.96e8 with 8 blocks per SM looping over the bonds (together with the deferred vertex
         # search of f306ba7, since reverted: benchmarks/results/h200_0646957_vs_5f5be79.json)

@@ -32,7 +32,12 @@ fixed-capacity log (atomic slot counter; the host raises if the counter passed t
 Precision (SPEC §7): poses and the creation transform (q_ji, t_ji) are float64, so a rigid motion
 gives strains at the 1e-16 level; the per-point geometric constants (p_k, A_k, n_i, 1/L_c, γ,
 e_k) are float32. An error of 1e-7 relative in those moves a point or scales a stiffness by 1e-7
-but cannot create a strain at rest (d_k is exactly zero when q_rel = 1 and δ = 0).
+but cannot create a strain at rest (d_k is exactly zero when q_rel = 1 and δ = 0). The per-point
+work (d_k, stresses, forces, the corner field) runs in float64 or, with ``mixed``, in float32
+after q_rel and δ were formed in float64: it multiplies those small relative quantities, so it
+keeps float64's rigid-motion strain and adds a relative error of ~1e-7 to a strain
+(benchmarks/bench_precision.py, tests/test_bonds.py::test_mixed_precision_matches_float64), at
+128 registers instead of 216 for the moment kernel (ptxas sm_90).
 """
 import warp as wp
 
@@ -121,36 +126,45 @@ class BondDiag:
     normal: wp.array(dtype=wp.vec3d)  # per bond: bisector normal [-]
 
 
-@wp.struct
-class PointStress:
-    d: wp.vec3d  # relative displacement p_j - p_i, body-i frame [m]
-    sigma: wp.float64  # normal stress [Pa]
-    tau: wp.vec3d  # shear stress vector, body-i frame [Pa]
+PRECISIONS = ("float64", "mixed")  # the per-point arithmetic of the bond kernel (module docstring)
 
 
-@wp.func
-def point_stress(law: BondLaw, p: wp.vec3d, delta: wp.vec3d, qv: wp.vec3d, qw2: wp.float64, nb: wp.vec3d,
-                 inv_lc: wp.float64) -> PointStress:
-    """Eq. 5, 7, 8 at one point: d = δ + (R_rel − I) p, σ = D11 d·n/L_c, τ⃗ = D22 (d − (d·n) n)/L_c."""
-    out = PointStress()
-    c1 = wp.cross(qv, p)
-    d = delta + qw2 * c1 + wp.float64(2.0) * wp.cross(qv, c1)
-    dn = wp.dot(d, nb)
-    out.d = d
-    out.sigma = law.d11 * dn * inv_lc
-    out.tau = (law.d22 * inv_lc) * (d - dn * nb)
-    return out
+def point_law(mixed: bool):
+    """Eq. 5, 7, 8 at one point, in float32 (``mixed``) or float64: returns d = δ + (R_rel − I) p
+    (from the quaternion's vector part qv and 2w), σ = D11 d·n/L_c, τ⃗ = D22 (d − (d·n) n)/L_c."""
+    S = wp.float32 if mixed else wp.float64
+    V = wp.vec3f if mixed else wp.vec3d
+
+    @wp.func(name="point_stress_" + ("mixed" if mixed else "float64"))
+    def point_stress(d11: S, d22: S, p: V, delta: V, qv: V, qw2: S, nb: V, inv_lc: S):
+        c1 = wp.cross(qv, p)
+        d = delta + qw2 * c1 + S(2.0) * wp.cross(qv, c1)
+        dn = wp.dot(d, nb)
+        return d, d11 * dn * inv_lc, (d22 * inv_lc) * (d - dn * nb)
+
+    return point_stress
 
 
-def bond_force_kernel(extrapolate: bool, diagnostics: bool):
-    """The bond kernel of one placement and output: ``extrapolate`` (the ``moment`` placement's
-    corner check, module docstring) and ``diagnostics`` (per-point output into BondDiag, for
-    BondPhase.probe) are compiled in or out, so the step's kernel carries neither the corner sums
-    of the other placement nor the probe's stores (ptxas sm_90, moment: 208 registers and no
-    spills, against 255 and 124 B of spills with both compiled in). `workers` threads each take
-    every workers-th bond: one thread per bond on a GPU, one thread on the CPU, where every thread
-    of a launch copies the kernel's struct arguments (BondPhase.workers)."""
-    tag = ("moment" if extrapolate else "corners") + ("_probe" if diagnostics else "")
+POINT_LAW = {m: point_law(m) for m in (False, True)}
+point_stress = POINT_LAW[False]  # the float64 point law (benchmarks/bench_precision.py)
+
+
+def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
+    """The bond kernel of one placement, output and precision: ``extrapolate`` (the ``moment``
+    placement's corner check, module docstring) and ``diagnostics`` (per-point output into
+    BondDiag, for BondPhase.probe) are compiled in or out, so the step's kernel carries neither
+    the corner sums of the other placement nor the probe's stores; ``mixed`` does the per-point
+    work in float32 after the bond's relative transform was formed in float64 (module
+    docstring). `workers` threads each take every workers-th bond: one thread per bond on a GPU,
+    one thread on the CPU, where every thread of a launch copies the kernel's struct arguments
+    (BondPhase.workers). ptxas sm_90, the step's kernels: moment 216 registers (mixed 128),
+    corners 126 (96), no spills."""
+    tag = ("moment" if extrapolate else "corners") + ("_mixed" if mixed else "") + ("_probe" if diagnostics else "")
+    S = wp.float32 if mixed else wp.float64  # per-point scalar, vector, matrix, quaternion
+    V = wp.vec3f if mixed else wp.vec3d
+    M = wp.mat33f if mixed else wp.mat33d
+    Q = wp.quatf if mixed else wp.quatd
+    point_stress_s = POINT_LAW[mixed]
 
     @wp.func(name=f"bond_step_{tag}")
     def bond_step(bodies: Bodies, B: BondArrays, law: BondLaw, log: BreakLog, step: wp.array(dtype=wp.int32),
@@ -167,50 +181,52 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
         qj = bodies.q[j]
         q_ij = wp.quat_inverse(qi) * qj  # R_iᵀ R_j
         q_rel = q_ij * B.q_ji[b]
-        delta = wp.quat_rotate_inv(qi, xj - xi) + wp.quat_rotate(q_ij, B.t_ji[b])
-        qv = wp.vec3d(q_rel[0], q_rel[1], q_rel[2])
-        qw2 = wp.float64(2.0) * q_rel[3]
-        n0 = wp.vec3d(B.normal[b])
-        nb = wp.normalize(n0 + wp.quat_rotate(q_rel, n0))
-        inv_lc = wp.float64(B.inv_lc[b])
+        delta = V(wp.quat_rotate_inv(qi, xj - xi) + wp.quat_rotate(q_ij, B.t_ji[b]))
+        qv = V(S(q_rel[0]), S(q_rel[1]), S(q_rel[2]))
+        qw2 = S(2.0) * S(q_rel[3])
+        n0 = V(B.normal[b])
+        nb = wp.normalize(n0 + wp.quat_rotate(Q(q_rel), n0))
+        inv_lc = S(B.inv_lc[b])
+        d11 = S(law.d11)
+        d22 = S(law.d22)
         p0 = B.pstart[b]
         npt = B.pstart[b + 1] - p0
 
-        v0 = wp.vec3d(F0, F0, F0)
-        om = wp.vec3d(F0, F0, F0)
-        gam = F0
+        v0 = V()
+        om = V()
+        gam = S(0.0)
         if law.damped == 1:
-            gam = wp.float64(B.damp[b])
+            gam = S(B.damp[b])
             wi = wp.quat_rotate_inv(qi, bodies.w[i])
             wj = wp.quat_rotate_inv(qi, bodies.w[j])
-            v0 = wp.quat_rotate_inv(qi, bodies.v[j] - bodies.v[i]) + wp.cross(wj, wp.quat_rotate_inv(qi, xi - xj))
-            om = wj - wi
+            v0 = V(wp.quat_rotate_inv(qi, bodies.v[j] - bodies.v[i]) + wp.cross(wj, wp.quat_rotate_inv(qi, xi - xj)))
+            om = V(wj - wi)
+        sqrt_d11 = S(law.sqrt_d11)
+        sqrt_d22 = S(law.sqrt_d22)
 
-        f_sum = wp.vec3d(F0, F0, F0)
-        t_i = wp.vec3d(F0, F0, F0)
-        t_j = wp.vec3d(F0, F0, F0)
+        f_sum = V()
+        t_i = V()
+        t_j = V()
         # area-weighted sums for the linear stress field (extrapolate)
-        a_sum = F0
-        c_sum = wp.vec3d(F0, F0, F0)
-        s0 = F0
-        s1 = wp.vec3d(F0, F0, F0)
-        t0 = wp.vec3d(F0, F0, F0)
-        t1 = wp.mat33d()
+        a_sum = S(0.0)
+        c_sum = V()
+        s0 = S(0.0)
+        s1 = V()
+        t0 = V()
+        t1 = M()
         for k in range(npt):
             if (mask & (1 << k)) != 0:
-                p = wp.vec3d(B.point[p0 + k])
-                ak = wp.float64(B.area[p0 + k])
-                ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
-                s = ps.sigma
-                tv = ps.tau
+                p = V(B.point[p0 + k])
+                ak = S(B.area[p0 + k])
+                d, s, tv = point_stress_s(d11, d22, p, delta, qv, qw2, nb, inv_lc)
                 f = ak * (s * nb + tv)
                 if law.damped == 1:
                     vr = v0 + wp.cross(om, p)
                     vn = wp.dot(vr, nb)
-                    f = f + (ak * gam) * (law.sqrt_d11 * vn * nb + law.sqrt_d22 * (vr - vn * nb))
+                    f = f + (ak * gam) * (sqrt_d11 * vn * nb + sqrt_d22 * (vr - vn * nb))
                 f_sum = f_sum + f
                 t_i = t_i + wp.cross(p, f)
-                t_j = t_j + wp.cross(p + ps.d, f)
+                t_j = t_j + wp.cross(p + d, f)
                 if wp.static(extrapolate):
                     a_sum += ak
                     c_sum = c_sum + ak * p
@@ -220,26 +236,29 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
                     t1 = t1 + ak * wp.outer(tv, p)
                 if wp.static(diagnostics):
                     g = p0 + k
-                    diag.sigma[g] = s
-                    diag.tau[g] = wp.quat_rotate(qi, tv)
-                    diag.strain[g] = wp.vec2d(s / law.d11, wp.length(tv) / law.d22)
-                    diag.force[g] = wp.quat_rotate(qi, f)
-                    diag.pos[g] = xi + wp.quat_rotate(qi, p)
-                    diag.energy[g] = HALF * ak / inv_lc * (s * s / law.d11 + wp.dot(tv, tv) / law.d22)
+                    s64 = wp.float64(s)
+                    tv64 = wp.vec3d(tv)
+                    diag.sigma[g] = s64
+                    diag.tau[g] = wp.quat_rotate(qi, tv64)
+                    diag.strain[g] = wp.vec2d(s64 / law.d11, wp.length(tv64) / law.d22)
+                    diag.force[g] = wp.quat_rotate(qi, wp.vec3d(f))
+                    diag.pos[g] = xi + wp.quat_rotate(qi, wp.vec3d(p))
+                    diag.energy[g] = HALF * wp.float64(ak) / wp.float64(inv_lc) * (s64 * s64 / law.d11
+                                                                                  + wp.dot(tv64, tv64) / law.d22)
         if wp.static(diagnostics):
-            diag.normal[b] = wp.quat_rotate(qi, nb)
+            diag.normal[b] = wp.quat_rotate(qi, wp.vec3d(nb))
 
-        fw = wp.quat_rotate(qi, f_sum)
-        add_wrench(bodies.f, bodies.t, i, fw, wp.quat_rotate(qi, t_i))
-        add_wrench(bodies.f, bodies.t, j, -fw, -(wp.quat_rotate(qi, t_j) + wp.cross(xi - xj, fw)))
+        fw = wp.quat_rotate(qi, wp.vec3d(f_sum))
+        add_wrench(bodies.f, bodies.t, i, fw, wp.quat_rotate(qi, wp.vec3d(t_i)))
+        add_wrench(bodies.f, bodies.t, j, -fw, -(wp.quat_rotate(qi, wp.vec3d(t_j)) + wp.cross(xi - xj, fw)))
 
         full = (1 << npt) - 1
         use_field = wp.static(extrapolate) and mask == full
-        cen = wp.vec3d(F0, F0, F0)
-        s_bar = F0
-        m_s = wp.vec3d(F0, F0, F0)
-        t_bar = wp.vec3d(F0, F0, F0)
-        m_t = wp.mat33d()
+        cen = V()
+        s_bar = S(0.0)
+        m_s = V()
+        t_bar = V()
+        m_t = M()
         if use_field:
             cen = c_sum / a_sum
             s_bar = s0 / a_sum
@@ -257,13 +276,13 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
                 sf = F0
                 tf = F0
                 if use_field:
-                    e = wp.vec3d(B.extrap[p0 + k])
-                    sf = s_bar + wp.dot(e, m_s)
-                    tf = wp.length(t_bar + m_t * e)
+                    e = V(B.extrap[p0 + k])
+                    sf = wp.float64(s_bar + wp.dot(e, m_s))
+                    tf = wp.float64(wp.length(t_bar + m_t * e))
                 else:
-                    own = point_stress(law, wp.vec3d(B.point[p0 + k]), delta, qv, qw2, nb, inv_lc)
-                    sf = own.sigma
-                    tf = wp.length(own.tau)
+                    d_own, s_own, t_own = point_stress_s(d11, d22, V(B.point[p0 + k]), delta, qv, qw2, nb, inv_lc)
+                    sf = wp.float64(s_own)
+                    tf = wp.float64(wp.length(t_own))
                 if wp.static(diagnostics):
                     diag.sigma_f[p0 + k] = sf
                     diag.tau_f[p0 + k] = tf
@@ -278,18 +297,19 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
                     B.point_state[p0 + k] = mode
                     slot = wp.atomic_add(log.count, 0, 1)
                     if slot < log.capacity:
-                        p = wp.vec3d(B.point[p0 + k])
-                        ps = point_stress(law, p, delta, qv, qw2, nb, inv_lc)
-                        ak = wp.float64(B.area[p0 + k])
+                        p = V(B.point[p0 + k])
+                        d_f, s_f, t_f = point_stress_s(d11, d22, p, delta, qv, qw2, nb, inv_lc)
+                        s_f64 = wp.float64(s_f)
+                        t_f64 = wp.vec3d(t_f)
                         log.step[slot] = step[0]
                         log.bond[slot] = b
                         log.point[slot] = k
                         log.mode[slot] = mode
-                        log.pos[slot] = xi + wp.quat_rotate(qi, p)
+                        log.pos[slot] = xi + wp.quat_rotate(qi, wp.vec3d(p))
                         log.sigma[slot] = sf
                         log.tau[slot] = tf
-                        log.energy[slot] = HALF * ak / inv_lc * (ps.sigma * ps.sigma / law.d11
-                                                                 + wp.dot(ps.tau, ps.tau) / law.d22)
+                        log.energy[slot] = HALF * wp.float64(B.area[p0 + k]) / wp.float64(inv_lc) * (
+                            s_f64 * s_f64 / law.d11 + wp.dot(t_f64, t_f64) / law.d22)
         if lost > 0:
             B.mask[b] = new_mask
             left = B.intact[b] - lost
@@ -313,7 +333,8 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool):
     return bond_forces
 
 
-BOND_KERNELS = {(e, g): bond_force_kernel(e, g) for e in (False, True) for g in (False, True)}
+BOND_KERNELS = {(e, g, m): bond_force_kernel(e, g, m) for e in (False, True) for g in (False, True)
+                for m in (False, True)}
 
 
 # ----------------------------------------------------------------------------- virtual-test helpers

@@ -29,16 +29,17 @@ def bond_material(**kw) -> BondMaterial:
 
 
 def build(tess, material, placement="moment", kinds="dynamic", device="cpu", restitution=0.5, friction=0.3,
-          log_capacity=None, radius=RADIUS, gravity=(0.0, 0.0, 0.0)):
-    """Bodies from a tessellation, bonds on every shared edge; returns a namespace with model,
-    state, phase (BondPhase), els (SheetElements), bonds (BondSet), tess."""
+          log_capacity=None, radius=RADIUS, gravity=(0.0, 0.0, 0.0), precision="float64"):
+    """Bodies from a tessellation, bonds on every shared edge (bond kernel of the given
+    precision); returns a namespace with model, state, phase (BondPhase), els (SheetElements),
+    bonds (BondSet), tess."""
     b = ModelBuilder(gravity=gravity)
     m = b.add_material(Material("ice", RHO, material.young, material.poisson, friction=friction,
                                 restitution=restitution))
     els = add_sheet(b, tess, radius, m, kind=kinds)
     bonds = BondSet.from_sheet(b, tess, els.body_ids, material, placement)
     model, state = b.finalize(device)
-    phase = bonds.finalize(model, log_capacity=log_capacity)
+    phase = bonds.finalize(model, log_capacity=log_capacity, precision=precision)
     return SimpleNamespace(model=model, state=state, phase=phase, els=els, bonds=bonds, tess=tess, builder=b)
 
 

@@ -406,6 +406,43 @@ def test_rigid_motion_gives_no_bond_force(device):
     assert i != j
 
 
+def test_mixed_precision_matches_float64(device):
+    """precision='mixed' (float32 per-point work after the bond's relative transform was formed
+    in float64): a rigid move 100 m away still gives zero strain, and a deformed sheet there gives
+    float64's strains, failure stresses and body forces to float32 rounding."""
+    tess = voronoi_sheet(4.0, 3.0, 0.5, 1.0, seed=3)
+    s64 = build(tess, bond_material(), device=device)
+    s32 = build(tess, bond_material(), device=device, precision="mixed")
+    rot = Rotation.from_rotvec(0.9 * np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0))
+    for s in (s64, s32):
+        rigid_transform(s.state, rot, shift=(100.0, -50.0, 20.0), omega=(0.3, -0.2, 0.5), velocity=(1.0, 2.0, -1.0))
+    pr = s32.phase.probe(s32.state)
+    scale = s32.bonds.material.d11 * s32.bonds.point_area.max()  # force of a unit strain on one point
+    # 1e-9 (the issue's figure), as for float64: the float32 work multiplies the small relative
+    # quantities, so it adds relative, not absolute, error. Measured 5e-14.
+    assert np.abs(pr["strain"]).max() < 1e-9
+    assert np.abs(pr["force"]).max() < 1e-9 * scale
+    # deform both alike: body moves of 1e-4 m and turns of 1e-4 rad, strains up to ~2e-4 (above
+    # the failure strain 1.2e-4: the probe does not break bonds)
+    rng = np.random.default_rng(5)
+    dx = rng.normal(0.0, 1e-4, (s64.model.n_bodies, 3))
+    turn = Rotation.from_rotvec(rng.normal(0.0, 1e-4, (s64.model.n_bodies, 3)))
+    for s in (s64, s32):
+        s.state.x.assign(s.state.x.numpy() + dx)
+        s.state.q.assign((turn * Rotation.from_quat(s.state.q.numpy())).as_quat())
+    a, b = s64.phase.probe(s64.state), s32.phase.probe(s32.state)
+    # of the largest value: 1e-6 for strains and forces (float32 rounds at 6e-8; measured 5e-8 to
+    # 2.3e-7 over four seeds), 3e-6 for the failure stresses (the corner field differences
+    # area-weighted sums: measured 2e-7 to 1.0e-6); forming δ in float32 instead would err by
+    # 1e-5 in strain here (the 100 m shift), ~5 % of the largest
+    for k, tol in (("strain", 1e-6), ("sigma_f", 3e-6), ("tau_f", 3e-6), ("body_force", 1e-6),
+                   ("body_torque", 1e-6)):
+        err = np.abs(a[k] - b[k]).max() / np.abs(a[k]).max()
+        report("mixed_precision", **{f"{k}_rel_err": err})
+        assert err < tol, f"{k}: mixed differs from float64 by {err:.1e} of the largest value"
+    assert np.abs(a["strain"]).max() > 5e-5  # the sheet is really strained
+
+
 # --------------------------------------------------------------------------- fracture + contact
 
 

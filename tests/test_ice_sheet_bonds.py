@@ -184,6 +184,9 @@ def test_bond_input_errors():
         BondSet.from_faces(b, [(0, 1), (1, 0)], [sq, sq], bond_material(), "moment")
     with pytest.raises(BondError, match="sigma_t"):
         BondSet.from_faces(b, [(0, 1)], [sq], bond_material(sigma_t=-1.0), "moment")
+    model, _ = b.finalize("cpu")
+    with pytest.raises(BondError, match=r"precision='half' must be one of \('float64', 'mixed'\)"):
+        BondSet.from_faces(b, [(0, 1)], [sq], bond_material(), "moment").finalize(model, precision="half")
 
 
 def test_contact_pipeline_sees_the_bonds():
