@@ -37,7 +37,7 @@ work (d_k, stresses, forces, the corner field) runs in float64 or, with ``mixed`
 after q_rel and δ were formed in float64: it multiplies those small relative quantities, so it
 keeps float64's rigid-motion strain and adds a relative error of ~1e-7 to a strain
 (benchmarks/bench_precision.py, tests/test_bonds.py::test_mixed_precision_matches_float64), at
-128 registers instead of 216 for the moment kernel (ptxas sm_90).
+127 registers instead of 216 for the moment kernel (ptxas sm_90).
 """
 import warp as wp
 
@@ -157,7 +157,7 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
     work in float32 after the bond's relative transform was formed in float64 (module
     docstring). `workers` threads each take every workers-th bond: one thread per bond on a GPU,
     one thread on the CPU, where every thread of a launch copies the kernel's struct arguments
-    (BondPhase.workers). ptxas sm_90, the step's kernels: moment 216 registers (mixed 128),
+    (BondPhase.workers). ptxas sm_90, the step's kernels: moment 216 registers (mixed 127),
     corners 126 (96), no spills."""
     tag = ("moment" if extrapolate else "corners") + ("_mixed" if mixed else "") + ("_probe" if diagnostics else "")
     S = wp.float32 if mixed else wp.float64  # per-point scalar, vector, matrix, quaternion
@@ -273,23 +273,23 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
         for k in range(npt):
             bit = 1 << k
             if (mask & bit) != 0:
-                sf = F0
-                tf = F0
+                sf = S(0.0)
+                tf = S(0.0)
                 if use_field:
                     e = V(B.extrap[p0 + k])
-                    sf = wp.float64(s_bar + wp.dot(e, m_s))
-                    tf = wp.float64(wp.length(t_bar + m_t * e))
+                    sf = s_bar + wp.dot(e, m_s)
+                    tf = wp.length(t_bar + m_t * e)
                 else:
                     d_own, s_own, t_own = point_stress_s(d11, d22, V(B.point[p0 + k]), delta, qv, qw2, nb, inv_lc)
-                    sf = wp.float64(s_own)
-                    tf = wp.float64(wp.length(t_own))
+                    sf = s_own
+                    tf = wp.length(t_own)
                 if wp.static(diagnostics):
-                    diag.sigma_f[p0 + k] = sf
-                    diag.tau_f[p0 + k] = tf
+                    diag.sigma_f[p0 + k] = wp.float64(sf)
+                    diag.tau_f[p0 + k] = wp.float64(tf)
                 mode = int(0)
-                if sf > law.sigma_t:
+                if wp.float64(sf) > law.sigma_t:
                     mode = MODE_TENSION
-                elif tf > law.cohesion + wp.max(-sf, F0) * law.tan_phi:
+                elif wp.float64(tf) > law.cohesion + wp.max(-wp.float64(sf), F0) * law.tan_phi:
                     mode = MODE_SHEAR
                 if mode != 0:
                     new_mask = new_mask & (~bit)
@@ -306,8 +306,8 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
                         log.point[slot] = k
                         log.mode[slot] = mode
                         log.pos[slot] = xi + wp.quat_rotate(qi, wp.vec3d(p))
-                        log.sigma[slot] = sf
-                        log.tau[slot] = tf
+                        log.sigma[slot] = wp.float64(sf)
+                        log.tau[slot] = wp.float64(tf)
                         log.energy[slot] = HALF * wp.float64(B.area[p0 + k]) / wp.float64(inv_lc) * (
                             s_f64 * s_f64 / law.d11 + wp.dot(t_f64, t_f64) / law.d22)
         if lost > 0:
