@@ -22,6 +22,9 @@ length D along a skew direction):
              relative to ε0.
 Speed: the per-bond strain kernel of each option (one thread per bond, all points, the strains
 stored), medians of timed launches on the device given; the ratio to `f64` in the same run.
+Calibration: the virtual tests of dpdem_warp.calibration (three-point bending of a square and a
+Voronoi beam, uniaxial tension) with the product's bond kernel in `float64` and in `mixed`:
+the relative difference of E, strength and peak load.
 
     python benchmarks/bench_precision.py                       # 1e4-cell sheet, CPU
     python benchmarks/bench_precision.py --device cuda:0 --cells 1e6 --json out.json
@@ -31,6 +34,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import platform
 import time
 
@@ -39,6 +43,8 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from bench_bonded_sheet import build
+from dpdem_warp import calibration as cal
+from dpdem_warp.bonds import BondMaterial
 from dpdem_warp.kernels import bond as kb
 
 OPTIONS = ("f64", "mixed", "f32-rel", "f32-world")
@@ -197,18 +203,44 @@ def speed(sheet: Sheet, repeats: int, launches: int) -> dict:
     return {o: {"launch_s": med[o], "vs_f64": med[o] / med["f64"]} for o in OPTIONS}
 
 
+CALIBRATION_TESTS = {
+    "three_point_bending_square": (lambda mat, p, dev: cal.three_point_bending(mat, device=dev, bond_precision=p),
+                                   ("E_flex", "flexural_strength", "peak_load")),
+    "three_point_bending_voronoi": (lambda mat, p, dev: cal.three_point_bending(mat, mesh="voronoi", cell_size=0.5,
+                                                                               device=dev, bond_precision=p),
+                                    ("E_flex", "flexural_strength", "peak_load")),
+    "uniaxial_tension_square": (lambda mat, p, dev: cal.uniaxial(mat, mode="tension", device=dev, bond_precision=p),
+                                ("E", "strength", "failure_strain")),
+}
+
+
+def calibration(device: str) -> dict:
+    """The virtual tests with both bond-kernel precisions: each quantity and |mixed − float64| / |float64|."""
+    mat = BondMaterial(young=5e9, poisson=0.3, sigma_t=0.6e6, cohesion=0.6e6, friction_angle_deg=30.0,
+                       damping_ratio=0.1)
+    out = {}
+    for name, (run, keys) in CALIBRATION_TESTS.items():
+        r = {p: run(mat, p, device) for p in ("float64", "mixed")}
+        out[name] = {k: dict(float64=r["float64"][k], mixed=r["mixed"][k],
+                             rel_diff=abs(r["mixed"][k] - r["float64"][k]) / abs(r["float64"][k])) for k in keys}
+    return out
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--cells", type=float, default=1e4)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--launches", type=int, default=20)
+    ap.add_argument("--no-calibration", dest="calibration", action="store_false",
+                    help="skip the virtual tests with both bond-kernel precisions")
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
     wp.init()
     sheet = Sheet(int(args.cells), args.device)
     err = errors(sheet)
     spd = speed(sheet, args.repeats, args.launches)
+    calib = calibration(args.device) if args.calibration else {}
     dev = wp.get_device(args.device)
     print(f"\nbond strain precision, {sheet.n_bodies} cells, {sheet.phase.n_points} bond points, "
           f"{dev.name} ({args.device}), Warp {wp.__version__}")
@@ -219,14 +251,16 @@ def main() -> None:
                                                for o in OPTIONS))
     print("strain kernel, median per launch: " + ", ".join(f"{o} {1e3 * s['launch_s']:.3f} ms ({s['vs_f64']:.2f})"
                                                            for o, s in spd.items()))
+    for name, qs in calib.items():
+        print(f"{name}, mixed against float64: " + ", ".join(f"{k} {q['float64']:.6g} ({q['rel_diff']:.1e})"
+                                                               for k, q in qs.items()))
     if args.json:
         info = dict(device=dev.name, alias=args.device, warp=wp.__version__, host=platform.node(), cells=sheet.n_bodies,
                     bonds=sheet.phase.n_bonds, bond_points=sheet.phase.n_points, stretch=STRETCH,
                     rotation_rad=0.9, repeats=args.repeats, launches=args.launches,
                     date=time.strftime("%Y-%m-%d %H:%M:%S"))
         with open(args.json + ".tmp", "w") as f:
-            json.dump(dict(info=info, errors=err, speed=spd), f, indent=1)
-        import os
+            json.dump(dict(info=info, errors=err, speed=spd, calibration=calib), f, indent=1)
         os.replace(args.json + ".tmp", args.json)
 
 

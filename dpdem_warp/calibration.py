@@ -156,14 +156,17 @@ class Specimen:
     width: float
     thickness: float
     cell_size: float
+    bond_precision: str = "float64"  # BondSet.finalize precision of the bond kernel
 
 
 def build_specimen(material: BondMaterial, placement: str = "moment", mesh: str = "square",
                    length: float = 6.0, width: float = 1.0, thickness: float = 1.0, cell_size: float = 1.0,
                    seed: int = 0, radius: float | None = None, density: float = 900.0,
-                   contact_young: float | None = None, friction: float = 0.3) -> Specimen:
+                   contact_young: float | None = None, friction: float = 0.3,
+                   bond_precision: str = "float64") -> Specimen:
     """Beam L × W × h cut by the sheet generator (mesh = square | hex | voronoi) into bonded
-    elements of dilation radius r (default 2% of the cell size)."""
+    elements of dilation radius r (default 2% of the cell size); bond_precision: 'float64' or
+    'mixed' (BondSet.finalize)."""
     gens = {"square": lambda: square_sheet(length, width, thickness, cell_size, z_bottom=-0.5 * thickness),
             "hex": lambda: hex_sheet(length, width, thickness, cell_size, z_bottom=-0.5 * thickness),
             "voronoi": lambda: voronoi_sheet(length, width, thickness, cell_size, seed, z_bottom=-0.5 * thickness)}
@@ -176,7 +179,7 @@ def build_specimen(material: BondMaterial, placement: str = "moment", mesh: str 
     r = 0.02 * cell_size if radius is None else radius
     els = add_sheet(b, tess, r, m)
     bonds = BondSet.from_sheet(b, tess, els.body_ids, material, placement)
-    return Specimen(b, tess, els, bonds, length, width, thickness, cell_size)
+    return Specimen(b, tess, els, bonds, length, width, thickness, cell_size, bond_precision)
 
 
 def line_chords(tess, x0: float):
@@ -220,7 +223,7 @@ def _run_quasi_static(spec: Specimen, device, anchors, omega1: float, t_peak: fl
     """Build and run; measure(sim, phases) -> (load, displacement) per sample. Stops when the load
     fell below half its peak after a failure, or at t_max."""
     model, state = spec.builder.finalize(device)
-    bond_phase = spec.bonds.finalize(model, log_capacity=log_capacity)
+    bond_phase = spec.bonds.finalize(model, log_capacity=log_capacity, precision=spec.bond_precision)
     for a in anchors:
         a.pop("weight", None)
     anchor_phase = AnchorPhase(model, state, anchors, ramp_time=ramp_time)
@@ -278,11 +281,13 @@ def three_point_bending(material: BondMaterial, placement: str = "moment", mesh:
                         length: float = 6.0, width: float = 1.0, thickness: float = 1.0, cell_size: float = 1.0,
                         seed: int = 0, radius: float | None = None, density: float = 900.0, device: str = "cpu",
                         omega_t_peak: float = 60.0, omega_t_ramp: float = 10.0, drag_ratio: float = 0.1, dt_factor: float = 0.5,
-                        samples: int = 200, support_stiffness: float = 20.0) -> dict:
+                        samples: int = 200, support_stiffness: float = 20.0,
+                        bond_precision: str = "float64") -> dict:
     """Virtual three-point bending (module docstring). support_stiffness: spring stiffness of each
     line (support or loader) in units of the beam's bending stiffness 48 D11 I / S³.
     Returns E_flex [Pa], flexural_strength [Pa], peak_load [N], first-failure data and the curve."""
-    spec = build_specimen(material, placement, mesh, length, width, thickness, cell_size, seed, radius, density)
+    spec = build_specimen(material, placement, mesh, length, width, thickness, cell_size, seed, radius, density,
+                          bond_precision=bond_precision)
     L, W, h = length, width, thickness
     xs = 0.5 * cell_size
     S = L - 2 * xs
@@ -332,13 +337,15 @@ def uniaxial(material: BondMaterial, placement: str = "moment", mesh: str = "squ
              length: float = 6.0, width: float = 1.0, thickness: float = 1.0, cell_size: float = 1.0,
              seed: int = 0, radius: float | None = None, density: float = 900.0, device: str = "cpu",
              omega_t_peak: float = 60.0, omega_t_ramp: float = 10.0, drag_ratio: float = 0.1, dt_factor: float = 0.5,
-             samples: int = 200, end_stiffness: float = 10.0, strain_limit: float | None = None) -> dict:
+             samples: int = 200, end_stiffness: float = 10.0, strain_limit: float | None = None,
+             bond_precision: str = "float64") -> dict:
     """Virtual uniaxial tension or compression (module docstring). end_stiffness: stiffness of
     each end line in units of the specimen's axial stiffness D11 W h / L. Returns E [Pa],
     strength [Pa] (peak |stress|), first-failure data and the curve."""
     if mode not in ("tension", "compression"):
         raise ValueError(f"mode={mode!r} must be 'tension' or 'compression'")
-    spec = build_specimen(material, placement, mesh, length, width, thickness, cell_size, seed, radius, density)
+    spec = build_specimen(material, placement, mesh, length, width, thickness, cell_size, seed, radius, density,
+                          bond_precision=bond_precision)
     L, W, h = length, width, thickness
     xs = 0.5 * cell_size
     d11 = material.d11
