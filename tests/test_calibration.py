@@ -67,3 +67,20 @@ def test_sigma_t_for_target_flexural_strength():
     out = calibrate({"material": dict(young=5e9, poisson=0.3, sigma_t=0.6e6, cohesion=5e6), "test": "bending",
                      **BEAM})
     assert isinstance(out["flexural_strength"], float)
+
+
+def test_mixed_bond_precision_gives_the_same_calibration():
+    """The bond kernel's `mixed` precision (float32 per-point work) leaves the calibrated beam
+    properties where float64 puts them: same flexural modulus and strength, same failure."""
+    mat = bond_material(sigma_t=0.6e6, cohesion=0.6e6)
+    a = three_point_bending(mat, "moment", **BEAM)
+    b = three_point_bending(mat, "moment", **BEAM, bond_precision="mixed")
+    report("mixed_calibration", E_rel=b["E_flex"] / a["E_flex"] - 1,
+           strength_rel=b["flexural_strength"] / a["flexural_strength"] - 1)
+    # 1e-6: float32 rounds the bond forces at ~1e-7 (measured 2.7e-8 and 2.3e-8); δ formed in
+    # float32 (positions up to 8 m) would move the strains by ~5e-7 absolute, 0.5 % of the
+    # failure strain here
+    assert b["E_flex"] == pytest.approx(a["E_flex"], rel=1e-6)
+    assert b["flexural_strength"] == pytest.approx(a["flexural_strength"], rel=1e-6)
+    assert b["first_failure"]["mode"] == a["first_failure"]["mode"]
+    assert b["steps"] == a["steps"]
