@@ -39,8 +39,39 @@ from dpdem_warp.sheet import hex_sheet, square_sheet
 from dpdem_warp.simulator import Simulator
 
 
+_HOST = {}  # host-side sheets already built in this process: (n, mesh, order, placement, seed) -> parts
+
+
 def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0,
           precision: str = "float64"):
+    """The sheet on the device, with `broken` of its bonds broken and small random velocities.
+    The host-side part (tessellation, elements, bonds: most of the build time at 1e6) is made once
+    per process and key, so that runs of the same sheet in other precisions reuse it."""
+    key = (n, mesh, order, placement, seed)
+    reused = key in _HOST
+    if not reused:
+        _HOST[key] = build_host(n, mesh, order, placement, seed)
+    b, bonds, host_s = _HOST[key]
+    t0 = time.perf_counter()
+    model, state = b.finalize(device)
+    phase = bonds.finalize(model, precision=precision)
+    rng = np.random.default_rng(seed + 1)
+    if broken > 0:
+        gone = rng.random(bonds.n_bonds) < broken
+        mask = phase.arrays.mask.numpy()
+        mask[: bonds.n_bonds][gone] = 0
+        intact = phase.arrays.intact.numpy()
+        intact[: bonds.n_bonds][gone] = 0
+        phase.arrays.mask.assign(mask)
+        phase.arrays.intact.assign(intact)
+    state.v.assign(rng.normal(0.0, 1e-3, (model.n_bodies, 3)))
+    t_fin = time.perf_counter() - t0
+    return dict(model=model, state=state, phase=phase, bonds=bonds,
+                build_s=dict(host_s, finalize=t_fin, host_reused=reused))
+
+
+def build_host(n: int, mesh: str, order: str, placement: str, seed: int):
+    """ModelBuilder and BondSet of the sheet, and their build times [s]."""
     t0 = time.perf_counter()
     side = math.sqrt(n)
     if mesh == "hex":
@@ -59,22 +90,7 @@ def build(n: int, device: str, mesh: str, order: str, placement: str, broken: fl
                        damping_ratio=0.1)
     bonds = BondSet.from_sheet(b, tess, els.body_ids, mat, placement)
     t_b = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    model, state = b.finalize(device)
-    phase = bonds.finalize(model, precision=precision)
-    rng = np.random.default_rng(seed + 1)
-    if broken > 0:
-        gone = rng.random(bonds.n_bonds) < broken
-        mask = phase.arrays.mask.numpy()
-        mask[: bonds.n_bonds][gone] = 0
-        intact = phase.arrays.intact.numpy()
-        intact[: bonds.n_bonds][gone] = 0
-        phase.arrays.mask.assign(mask)
-        phase.arrays.intact.assign(intact)
-    state.v.assign(rng.normal(0.0, 1e-3, (model.n_bodies, 3)))
-    t_fin = time.perf_counter() - t0
-    return dict(model=model, state=state, phase=phase, bonds=bonds,
-                build_s=dict(tessellation=t_tess, elements=t_el, bonds=t_b, finalize=t_fin))
+    return b, bonds, dict(tessellation=t_tess, elements=t_el, bonds=t_b)
 
 
 def timed(fn, n_rep: int, device) -> float:
