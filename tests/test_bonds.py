@@ -406,13 +406,14 @@ def test_rigid_motion_gives_no_bond_force(device):
     assert i != j
 
 
-def test_mixed_precision_matches_float64(device):
+@pytest.mark.parametrize("placement", ["moment", "corners"])
+def test_mixed_precision_matches_float64(device, placement):
     """precision='mixed' (float32 per-point work after the bond's relative transform was formed
-    in float64): a rigid move 100 m away still gives zero strain, and a deformed sheet there gives
-    float64's strains, failure stresses and body forces to float32 rounding."""
+    in float64), both placements: a rigid move 100 m away still gives zero strain, and a deformed
+    sheet there gives float64's strains, failure stresses and body forces to float32 rounding."""
     tess = voronoi_sheet(4.0, 3.0, 0.5, 1.0, seed=3)
-    s64 = build(tess, bond_material(), device=device)
-    s32 = build(tess, bond_material(), device=device, precision="mixed")
+    s64 = build(tess, bond_material(), placement, device=device)
+    s32 = build(tess, bond_material(), placement, device=device, precision="mixed")
     rot = Rotation.from_rotvec(0.9 * np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0))
     for s in (s64, s32):
         rigid_transform(s.state, rot, shift=(100.0, -50.0, 20.0), omega=(0.3, -0.2, 0.5), velocity=(1.0, 2.0, -1.0))
@@ -438,7 +439,7 @@ def test_mixed_precision_matches_float64(device):
     for k, tol in (("strain", 1e-6), ("sigma_f", 3e-6), ("tau_f", 3e-6), ("body_force", 1e-6),
                    ("body_torque", 1e-6)):
         err = np.abs(a[k] - b[k]).max() / np.abs(a[k]).max()
-        report("mixed_precision", **{f"{k}_rel_err": err})
+        report(f"mixed_precision_{placement}", **{f"{k}_rel_err": err})
         assert err < tol, f"{k}: mixed differs from float64 by {err:.1e} of the largest value"
     assert np.abs(a["strain"]).max() > 5e-5  # the sheet is really strained
 
