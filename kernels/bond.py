@@ -145,8 +145,7 @@ def point_law(mixed: bool):
     return point_stress
 
 
-POINT_LAW = {m: point_law(m) for m in (False, True)}
-point_stress = POINT_LAW[False]  # the float64 point law (benchmarks/bench_precision.py)
+POINT_LAW = {m: point_law(m) for m in (False, True)}  # by `mixed` (also benchmarks/bench_precision.py)
 
 
 def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
