@@ -420,7 +420,8 @@ def test_mixed_precision_matches_float64(device, placement):
     pr = s32.phase.probe(s32.state)
     scale = s32.bonds.material.d11 * s32.bonds.point_area.max()  # force of a unit strain on one point
     # 1e-9 (the figure), as for float64: the float32 work multiplies the small relative
-    # quantities, so it adds relative, not absolute, error. Measured 5e-14.
+    # quantities, so it adds relative, not absolute, error. Measured 1.1e-14 (strain) and 8.5e-15
+    # (force), as for float64.
     assert np.abs(pr["strain"]).max() < 1e-9
     assert np.abs(pr["force"]).max() < 1e-9 * scale
     # deform both alike: body moves of 1e-4 m and turns of 1e-4 rad, strains up to ~2e-4 (above
@@ -442,6 +443,7 @@ def test_mixed_precision_matches_float64(device, placement):
         report(f"mixed_precision_{placement}", **{f"{k}_rel_err": err})
         assert err < tol, f"{k}: mixed differs from float64 by {err:.1e} of the largest value"
     assert np.abs(a["strain"]).max() > 5e-5  # the sheet is really strained
+    assert np.abs(a["strain"] - b["strain"]).max() > 0  # and the mixed kernel ran (it rounds in float32)
 
 
 # --------------------------------------------------------------------------- fracture + contact

@@ -80,6 +80,7 @@ def test_mixed_bond_precision_gives_the_same_calibration():
     # 1e-6: float32 rounds the bond forces at ~1e-7 (measured 2.7e-8 and 2.3e-8); δ formed in
     # float32 (positions up to 8 m) would move the strains by ~5e-7 absolute, 0.5 % of the
     # failure strain here
+    assert b["E_flex"] != a["E_flex"]  # the mixed kernel ran (it rounds in float32)
     assert b["E_flex"] == pytest.approx(a["E_flex"], rel=1e-6)
     assert b["flexural_strength"] == pytest.approx(a["flexural_strength"], rel=1e-6)
     assert b["first_failure"]["mode"] == a["first_failure"]["mode"]
