@@ -152,6 +152,16 @@ class SubGeometry:
 
 
 @wp.func
+def no_sub_contact(hint: int) -> SubGeometry:
+    """A SubGeometry that does not touch (valid 0, weight 0), carrying the hint on."""
+    out = SubGeometry()
+    out.valid = 0
+    out.weight = F0
+    out.hint = hint
+    return out
+
+
+@wp.func
 def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0: wp.vec3d, a1: wp.vec3d,
                      R_ba: wp.quatd, t_ba: wp.vec3d, xa: wp.vec3d, qa: wp.quatd, xb: wp.vec3d, qb: wp.quatd,
                      blend: wp.float64, hint: int) -> SubGeometry:
@@ -164,10 +174,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     sub-contact. The end weight depends on the four segment ends alone; its gradient over them
     (edge_weight_gradient, analytic) is chained to the rigid motions of A and B. hint: a guess of
     the crossing point's closest feature on P_A (see vertex_sub_contact)."""
-    out = SubGeometry()
-    out.valid = 0
-    out.weight = F0
-    out.hint = hint
+    out = no_sub_contact(hint)
     ra = geom.radius[sa]
     rb = geom.radius[sb]
     gap = ra + rb
@@ -237,10 +244,7 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     step's, or NO_HINT), which saves the search when right (vertex_vs_polyhedron_hinted). Returns n
     from V toward P (world), the weight w = 1 − ramp(m/blend) from V's support margin m, and w's
     exact gradient, V in the A slots (U = w(m) φ: the generalised force of the weight is −φ ∇w)."""
-    out = SubGeometry()
-    out.valid = 0
-    out.weight = F0
-    out.hint = hint
+    out = no_sub_contact(hint)
     rv = geom.radius[sv]
     rp = geom.radius[sp]
     gap = rv + rp
