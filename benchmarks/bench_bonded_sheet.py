@@ -39,17 +39,18 @@ from dpdem_warp.sheet import hex_sheet, square_sheet
 from dpdem_warp.simulator import Simulator
 
 
-_HOST = {}  # host-side sheets already built in this process: (n, mesh, order, placement, seed) -> parts
+_HOST = {}  # the last host-side sheet built in this process: (n, mesh, order, placement, seed) -> parts
 
 
 def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0,
           precision: str = "float64"):
     """The sheet on the device, with `broken` of its bonds broken and small random velocities.
-    The host-side part (tessellation, elements, bonds: most of the build time at 1e6) is made once
-    per process and key, so that runs of the same sheet in other precisions reuse it."""
+    The host-side part (tessellation, elements, bonds: most of the build time at 1e6) of the last
+    sheet is kept, so that the runs of that sheet in other precisions, which follow it, reuse it."""
     key = (n, mesh, order, placement, seed)
     reused = key in _HOST
     if not reused:
+        _HOST.clear()  # one sheet at a time: earlier sizes need not stay in memory
         _HOST[key] = build_host(n, mesh, order, placement, seed)
     b, bonds, host_s = _HOST[key]
     t0 = time.perf_counter()
