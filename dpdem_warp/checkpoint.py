@@ -31,7 +31,8 @@ import numpy as np
 import warp as wp
 
 FORMAT = "dpdem_warp.checkpoint"
-FORMAT_VERSION = 2  # 2: the edge-pair work list holds each pair's item range (contact/edge_work/item_*)
+FORMAT_VERSION = 3  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
+# 3: it does not (the pair's tally that replaced it is zero between steps, so it is not stored)
 
 
 class CheckpointError(RuntimeError):

@@ -106,8 +106,7 @@ class CollisionPipeline:
         for name, dtype in (("slot", wp.int32), ("edge", wp.int32), ("passed", wp.uint64), ("offset", wp.int32)):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=dtype, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
-        self.edge_work.item_start = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
-        self.edge_work.item_count = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
+        self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.passing = SlotList()
         self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
@@ -273,7 +272,7 @@ class CollisionPipeline:
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
         # the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
-        # B's candidate bits and the item range), the bonds' slots, the reference poses and bounds
+        # B's candidate bits and the tally), the bonds' slots, the reference poses and bounds
         # of the motion check
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
-                   + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 16 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 12 + self.handover.bond_slot.shape[0] * 4 + n * 120)

@@ -161,7 +161,7 @@ class Simulator:
         # the sub-contact list in force (made at an earlier step, kept until the motion check flags)
         out["contact/list_due"] = c.list_due
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
-        for name in ("slot", "edge", "near_b", "item_start", "item_count", "n"):
+        for name in ("slot", "edge", "near_b", "n"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
         out["contact/steps_since"] = c.steps_since
         for k, p in enumerate(self.phases):

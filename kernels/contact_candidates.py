@@ -8,11 +8,11 @@ edge_pair_may_touch states.
 
 Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
 loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex candidates,
-candidate edges of both bodies, one work item per candidate edge of A, a pair's items contiguous),
-count_edge_pairs (thread per item: its passing edges of B, as bits, and their number),
-reserve_edge_pairs (thread per pair: the range in the pool, each item's place in it, the items with
-a pass queued, the pair's stiffness sum zeroed) and write_edge_pairs (thread per item with a pass,
-about 1 in 8). A pair's entries of one family stay contiguous, in no particular order
+candidate edges of both bodies, one work item per candidate edge of A),
+count_edge_pairs (thread per item: its passing edges of B, as bits, its place among its pair's
+passes from the pair's running tally, the item queued when it has a pass), reserve_edge_pairs
+(thread per pair: the range in the pool from the tally, which it zeroes for the next step, and the
+pair's stiffness sum zeroed) and write_edge_pairs (thread per item with a pass, about 1 in 8). A pair's entries of one family stay contiguous, in no particular order
 (contact.previous_entry searches them).
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
@@ -100,16 +100,15 @@ def write_entry(hist: History, e: int, slot: int, k: int):
 class EdgeWork:
     """Work list of the edge-pair listing: one item per (pair, candidate edge of A), so that the
     edge_vs_edge tests of a pair are spread over threads. Per pair slot, near_b holds the
-    candidate edges of B (bits, edges < EDGE_BITS) and item_start, item_count its items (contiguous)."""
+    candidate edges of B (bits, edges < EDGE_BITS) and tally the edge pairs its items passed."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
     passed: wp.array(dtype=wp.uint64)  # per item: bit eb set when (ea, eb) passed (eb < EDGE_BITS)
-    offset: wp.array(dtype=wp.int32)  # per item: its passed pairs (count pass), then its first entry
-    # within the pair's edge range (reserve pass)
+    offset: wp.array(dtype=wp.int32)  # per item: its first entry within the pair's edge range
     near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
-    item_start: wp.array(dtype=wp.int32)  # per pair slot: its first item
-    item_count: wp.array(dtype=wp.int32)  # per pair slot: its number of items
+    tally: wp.array(dtype=wp.int32)  # per pair slot: edge pairs passed so far this step (the count
+    # pass adds, the reserve pass reads it and zeroes it, so it is zero outside those two passes)
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     passing: SlotList  # the items with a passed pair (`slot` holds item indices; n zeroed before)
 
@@ -163,15 +162,12 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
     end = v[0] + v[1]
     write_free(hist, slot, out_b, nvb, nva, write_free(hist, slot, out_a, nva, 0, v[0], end), end)
 
-    work.item_count[slot] = 0
     if n_a == 0:
         return
     base = wp.atomic_add(work.n, 0, n_a)
     fit = wp.clamp(work.slot.shape[0] - base, 0, n_a)
     if fit < n_a:
         wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
-    work.item_start[slot] = base
-    work.item_count[slot] = fit
     m = int(0)
     for ea in range(nea):
         if m < fit and a_edge_near(geom, p, ea, bits_a, reach_b):
@@ -314,9 +310,13 @@ def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: in
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
                      workers: int):
     """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes as
-    bits and their number (work.offset, made a place by reserve_edge_pairs). Thread 0 also empties
-    this step's edge family, screened vertex entries and queue of passing items, which the
-    following passes fill.
+    bits; an item with a pass takes its place in its pair's range from the pair's tally and is
+    queued for the write pass. Thread 0 also empties this step's edge family, screened vertex
+    entries and queue of passing items, which the following passes fill.
+    The tally's atomics cost 0.18 ms at 1e6 bodies (H200, 2.61 against 2.43 ms without), the loop
+    over a pair's items that replaced them in the reserve pass (c814016) 1.4 ms: its threads
+    each read their own pair's items, uncoalesced and one after another
+    (benchmarks/results/h200_abb6af0_vs_08ad50f.json).
     Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
     blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
     0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
@@ -333,7 +333,9 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         if neb > EDGE_BITS:
             n += far_edge_pairs(geom, it, hist, 0, 0, 0)
         work.passed[i] = passed
-        work.offset[i] = n
+        if n > 0:
+            work.offset[i] = wp.atomic_add(work.tally, it.slot, n)
+            work.passing.slot[wp.atomic_add(work.passing.n, 0, 1)] = i
         i += workers
 
 
@@ -372,32 +374,13 @@ def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touc
 @wp.func
 def reserve_pair(hist: History, work: EdgeWork, slot: int, errors: wp.array(dtype=wp.int32)):
     """One kept pair after the count: its edge-pair range in the pool (flagged and cut on
-    overflow), each of its items' first entry in that range (in item order), its items with a pass
-    queued for the write pass, and its stiffness sum zeroed for this step's force passes."""
-    i0 = work.item_start[slot]
-    ni = work.item_count[slot]
-    n = int(0)
-    queued = int(0)
-    for k in range(ni):
-        c = work.offset[i0 + k]
-        n += c
-        if c > 0:
-            queued += 1
-    r = reserve(hist, 1, n, hist.slot.shape[0] - hist.v_cap, errors)
+    overflow), its tally zeroed for the next step's count and its stiffness sum for this step's
+    force passes."""
+    r = reserve(hist, 1, work.tally[slot], hist.slot.shape[0] - hist.v_cap, errors)
+    work.tally[slot] = 0
     hist.e_start[slot] = hist.v_cap + r[0]
     hist.e_count[slot] = r[1]
     hist.stiff[slot] = F0
-    if queued == 0:
-        return
-    q = wp.atomic_add(work.passing.n, 0, queued)
-    place = int(0)
-    for k in range(ni):
-        c = work.offset[i0 + k]
-        if c > 0:
-            work.offset[i0 + k] = place
-            work.passing.slot[q] = i0 + k
-            q += 1
-            place += c
 
 
 @wp.kernel
