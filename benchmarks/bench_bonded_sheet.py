@@ -33,6 +33,7 @@ from cuda_timing import kernel_times
 from dpdem_warp.bonds import BondMaterial, BondSet
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.ice_sheet import add_sheet
+from dpdem_warp.kernels.bond import DEFAULT_PRECISION, PRECISIONS
 from dpdem_warp.kernels.integration import advance_step
 from dpdem_warp.materials import Material
 from dpdem_warp.sheet import hex_sheet, square_sheet
@@ -43,7 +44,7 @@ _HOST = {}  # the last host-side sheet built in this process: (n, mesh, order, p
 
 
 def build(n: int, device: str, mesh: str, order: str, placement: str, broken: float, seed: int = 0,
-          precision: str = "float64"):
+          precision: str = DEFAULT_PRECISION):
     """The sheet on the device, with `broken` of its bonds broken and small random velocities.
     The host-side part (tessellation, elements, bonds: most of the build time at 1e6) of the last
     sheet is kept, so that the runs of that sheet in other precisions, which follow it, reuse it."""
@@ -182,7 +183,7 @@ def main(argv=None):
     p.add_argument("--device", default=None, help="warp device (default: cuda:0 if present, else cpu)")
     p.add_argument("--mesh", default="hex", choices=["hex", "square"])
     p.add_argument("--placement", default="moment", choices=["moment", "corners"])
-    p.add_argument("--precision", nargs="+", default=["float64"], choices=["float64", "mixed"],
+    p.add_argument("--precision", nargs="+", default=[DEFAULT_PRECISION], choices=PRECISIONS,
                    help="bond kernel precision(s), each run in turn (BondSet.finalize)")
     p.add_argument("--steps", type=int, default=None, help="timed steps (default 200 CPU, 2000 CUDA)")
     p.add_argument("--block", type=int, default=50, help="steps per captured block (even)")

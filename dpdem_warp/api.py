@@ -28,6 +28,7 @@ from scipy.spatial.transform import Rotation
 
 from . import shapes as shp
 from .builder import ModelBuilder
+from .kernels.bond import DEFAULT_PRECISION, PRECISIONS
 from .materials import Material
 
 
@@ -201,16 +202,15 @@ class Scene:
 
     def add_sheet(self, tessellation, material, radius: float, bonds=None, placement: str = "moment",
                   velocity=(0.0, 0.0, 0.0), kind="dynamic", name: str = "ice",
-                  bond_precision: str = "float64") -> list[int]:
+                  bond_precision: str = DEFAULT_PRECISION) -> list[int]:
         """One body per cell of a SheetTessellation (dpdem_warp.sheet: square_sheet, hex_sheet,
         voronoi_sheet), each the cell extruded over the sheet's thickness and dilated by ``radius``
         [m] (dpdem_warp.ice_sheet.add_sheet: identical cells share a shape, bodies in Morton order).
         ``bonds``: a dpdem_warp.bonds.BondMaterial bonds every shared face (``placement``
-        'moment' or 'corners', SPEC §4; ``bond_precision`` 'float64' or 'mixed', see
+        'moment' or 'corners', SPEC §4; ``bond_precision`` 'mixed' (default) or 'float64', see
         BondSet.finalize); the BondPhase is attached at build time (one bonded sheet per scene).
         kind: one kind for all cells or a list per cell. Returns body ids in cell order."""
         from .ice_sheet import add_sheet
-        from .kernels.bond import PRECISIONS
 
         _check(radius >= 0, f"add_sheet: radius={radius} m must be >= 0")
         _check(bond_precision in PRECISIONS,

@@ -363,15 +363,16 @@ class BondSet:
         z = 2.0 * self.material.damping_ratio
         return float((math.sqrt(1.0 + z * z) - z) / math.sqrt(lam.max()))
 
-    def finalize(self, model, log_capacity: int | None = None, precision: str = "float64") -> "BondPhase":
+    def finalize(self, model, log_capacity: int | None = None, precision: str = kb.DEFAULT_PRECISION) -> "BondPhase":
         """Upload to the model's device, put ``bond_adjacency`` and ``bond_intact`` into
         model.extras (before the Simulator is built) and return the BondPhase.
 
         log_capacity: breakage-log entries the device holds between two drains (default
         min(n_points, 2^20)); more failures than that between drains raise BondLogOverflow.
-        precision: the bond kernel's per-point arithmetic, 'float64' or 'mixed' (float32 after
-        the bond's relative transform was formed in float64: the rigid-motion strain of float64,
-        5.6e-8 relative error on a strain, benchmarks/bench_precision.py)."""
+        precision: the bond kernel's per-point arithmetic, 'mixed' (the default: float32 after
+        the bond's relative transform was formed in float64, so the rigid-motion strain of
+        float64 and 6e-8 (CPU) to 1.3e-7 (H200) relative error on a strain, at half the GPU time,
+        benchmarks/bench_precision.py) or 'float64'."""
         if precision not in kb.PRECISIONS:
             raise BondError(f"precision={precision!r} must be one of {kb.PRECISIONS}")
         if model.n_bodies != self.n_bodies:
@@ -385,7 +386,7 @@ class BondPhase:
     """Device bonds of one model: force, damping and failure each step (``apply``), the stable time
     step (``time_step_limit``), checkpoint arrays, the breakage log and broken counts."""
 
-    def __init__(self, bonds: BondSet, model, log_capacity: int | None = None, precision: str = "float64"):
+    def __init__(self, bonds: BondSet, model, log_capacity: int | None = None, precision: str = kb.DEFAULT_PRECISION):
         self.bonds, self.model = bonds, model
         dev = model.device
         self.device = dev

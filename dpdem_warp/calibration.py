@@ -156,17 +156,17 @@ class Specimen:
     width: float
     thickness: float
     cell_size: float
-    bond_precision: str = "float64"  # BondSet.finalize precision of the bond kernel
+    bond_precision: str = kb.DEFAULT_PRECISION  # BondSet.finalize precision of the bond kernel
 
 
 def build_specimen(material: BondMaterial, placement: str = "moment", mesh: str = "square",
                    length: float = 6.0, width: float = 1.0, thickness: float = 1.0, cell_size: float = 1.0,
                    seed: int = 0, radius: float | None = None, density: float = 900.0,
                    contact_young: float | None = None, friction: float = 0.3,
-                   bond_precision: str = "float64") -> Specimen:
+                   bond_precision: str = kb.DEFAULT_PRECISION) -> Specimen:
     """Beam L × W × h cut by the sheet generator (mesh = square | hex | voronoi) into bonded
-    elements of dilation radius r (default 2% of the cell size); bond_precision: 'float64' or
-    'mixed' (BondSet.finalize)."""
+    elements of dilation radius r (default 2% of the cell size); bond_precision: 'mixed' (default)
+    or 'float64' (BondSet.finalize)."""
     gens = {"square": lambda: square_sheet(length, width, thickness, cell_size, z_bottom=-0.5 * thickness),
             "hex": lambda: hex_sheet(length, width, thickness, cell_size, z_bottom=-0.5 * thickness),
             "voronoi": lambda: voronoi_sheet(length, width, thickness, cell_size, seed, z_bottom=-0.5 * thickness)}
@@ -282,7 +282,7 @@ def three_point_bending(material: BondMaterial, placement: str = "moment", mesh:
                         seed: int = 0, radius: float | None = None, density: float = 900.0, device: str = "cpu",
                         omega_t_peak: float = 60.0, omega_t_ramp: float = 10.0, drag_ratio: float = 0.1, dt_factor: float = 0.5,
                         samples: int = 200, support_stiffness: float = 20.0,
-                        bond_precision: str = "float64") -> dict:
+                        bond_precision: str = kb.DEFAULT_PRECISION) -> dict:
     """Virtual three-point bending (module docstring). support_stiffness: spring stiffness of each
     line (support or loader) in units of the beam's bending stiffness 48 D11 I / S³.
     Returns E_flex [Pa], flexural_strength [Pa], peak_load [N], first-failure data and the curve."""
@@ -338,7 +338,7 @@ def uniaxial(material: BondMaterial, placement: str = "moment", mesh: str = "squ
              seed: int = 0, radius: float | None = None, density: float = 900.0, device: str = "cpu",
              omega_t_peak: float = 60.0, omega_t_ramp: float = 10.0, drag_ratio: float = 0.1, dt_factor: float = 0.5,
              samples: int = 200, end_stiffness: float = 10.0, strain_limit: float | None = None,
-             bond_precision: str = "float64") -> dict:
+             bond_precision: str = kb.DEFAULT_PRECISION) -> dict:
     """Virtual uniaxial tension or compression (module docstring). end_stiffness: stiffness of
     each end line in units of the specimen's axial stiffness D11 W h / L. Returns E [Pa],
     strength [Pa] (peak |stress|), first-failure data and the curve."""

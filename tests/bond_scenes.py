@@ -13,6 +13,7 @@ from dpdem_warp.bonds import BondMaterial, BondSet
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.calibration import AnchorPhase, DragPhase
 from dpdem_warp.ice_sheet import add_sheet
+from dpdem_warp.kernels.bond import DEFAULT_PRECISION
 from dpdem_warp.materials import Material
 from dpdem_warp.sheet import square_sheet
 from dpdem_warp.simulator import Simulator
@@ -29,7 +30,7 @@ def bond_material(**kw) -> BondMaterial:
 
 
 def build(tess, material, placement="moment", kinds="dynamic", device="cpu", restitution=0.5, friction=0.3,
-          log_capacity=None, radius=RADIUS, gravity=(0.0, 0.0, 0.0), precision="float64"):
+          log_capacity=None, radius=RADIUS, gravity=(0.0, 0.0, 0.0), precision=DEFAULT_PRECISION):
     """Bodies from a tessellation, bonds on every shared edge (bond kernel of the given
     precision); returns a namespace with model, state, phase (BondPhase), els (SheetElements),
     bonds (BondSet), tess."""

@@ -412,7 +412,7 @@ def test_mixed_precision_matches_float64(device, placement):
     in float64), both placements: a rigid move 100 m away still gives zero strain, and a deformed
     sheet there gives float64's strains, failure stresses and body forces to float32 rounding."""
     tess = voronoi_sheet(4.0, 3.0, 0.5, 1.0, seed=3)
-    s64 = build(tess, bond_material(), placement, device=device)
+    s64 = build(tess, bond_material(), placement, device=device, precision="float64")
     s32 = build(tess, bond_material(), placement, device=device, precision="mixed")
     rot = Rotation.from_rotvec(0.9 * np.array([1.0, 2.0, 3.0]) / math.sqrt(14.0))
     for s in (s64, s32):
