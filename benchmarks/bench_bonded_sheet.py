@@ -126,18 +126,23 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
     c = sim.collision
     lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
     wp.synchronize_device(dev)
+    steps0 = sim.steps_done
     t0 = time.perf_counter()
     for _ in range(blocks):
         sim.run(args.block)
         phase.drain()
     wp.synchronize_device(dev)
-    t_step = (time.perf_counter() - t0) / (blocks * args.block)
+    # the steps that ran: with graphs, run() goes in whole blocks of min(--block, rebuild interval)
+    # steps, so run(50) makes 60 at the default interval of 20 (before 2026-12-13 this divided by
+    # blocks * --block: GPU rows 1.2x too slow)
+    steps = sim.steps_done - steps0
+    t_step = (time.perf_counter() - t0) / steps
     out = dict(order=order, precision=precision, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,
                pre_broken_bonds=int(phase.n_bonds - (phase.arrays.intact.numpy()[: phase.n_bonds] > 0).sum()),
-               dt=sim.dt, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
+               dt=sim.dt, steps_timed=steps, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
                build_s=s["build_s"], broken_during_run=phase.broken_counts())
     if hasattr(c, "lists_made"):  # sub-contact lists made per timed step
-        out["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / (blocks * args.block)
+        out["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / steps
     if args.split:
         reps = max(1, blocks)
         k = args.block

@@ -127,9 +127,10 @@ class BondDiag:
 
 
 PRECISIONS = ("float64", "mixed")  # the per-point arithmetic of the bond kernel (module docstring)
-# The default: on the H200, 1e6-element sheet, the mixed bond kernel took 0.47 ms against 0.93 and
-# the whole bonded step 2.24 ms against 2.80, for a strain error of 1.3e-7 relative and float64's
-# rigid-motion strain (benchmarks/results/h200_abb6af0_vs_08ad50f.json, h200_bond_precision.json)
+# The default: 1e6-element sheet, the mixed bond kernel took 0.47 ms against 0.93 (H200) and the
+# whole bonded step 1.97 ms against 2.44 (H100), for a strain error of 1.3e-7 relative and
+# float64's rigid-motion strain (benchmarks/results/h200_abb6af0_vs_08ad50f.json,
+# h100_d367c29_vs_abb6af0.json, h200_bond_precision.json)
 DEFAULT_PRECISION = "mixed"
 
 
