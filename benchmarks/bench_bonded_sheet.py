@@ -139,7 +139,8 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
     t_step = (time.perf_counter() - t0) / steps
     out = dict(order=order, precision=precision, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,
                pre_broken_bonds=int(phase.n_bonds - (phase.arrays.intact.numpy()[: phase.n_bonds] > 0).sum()),
-               dt=sim.dt, steps_timed=steps, step_s=t_step, element_steps_per_s=n_el / t_step, bond_point_steps_per_s=n_pts / t_step,
+               dt=sim.dt, steps_timed=steps, step_s=t_step, element_steps_per_s=n_el / t_step,
+               bond_point_steps_per_s=n_pts / t_step,
                build_s=s["build_s"], broken_during_run=phase.broken_counts())
     if hasattr(c, "lists_made"):  # sub-contact lists made per timed step
         out["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / steps

@@ -8,12 +8,12 @@ edge_pair_may_touch states.
 
 Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
 loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex candidates,
-candidate edges of both bodies, one work item per candidate edge of A),
-count_edge_pairs (thread per item: its passing edges of B, as bits, its place among its pair's
-passes from the pair's running tally, the item queued when it has a pass), reserve_edge_pairs
-(thread per pair: the range in the pool from the tally, which it zeroes for the next step, and the
-pair's stiffness sum zeroed) and write_edge_pairs (thread per item with a pass, about 1 in 8). A pair's entries of one family stay contiguous, in no particular order
-(contact.previous_entry searches them).
+candidate edges of both bodies, one work item per candidate edge of A), count_edge_pairs (thread
+per item: its passing edges of B, as bits, its place among its pair's passes from the pair's
+running tally, the item queued when it has a pass), reserve_edge_pairs (thread per pair: the
+range in the pool from the tally, which it zeroes for the next step, and the pair's stiffness sum
+zeroed) and write_edge_pairs (thread per item with a pass, about 1 in 8). A pair's entries of
+one family stay contiguous, in no particular order (contact.previous_entry searches them).
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
@@ -313,10 +313,11 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     bits; an item with a pass takes its place in its pair's range from the pair's tally and is
     queued for the write pass. Thread 0 also empties this step's edge family, screened vertex
     entries and queue of passing items, which the following passes fill.
-    The tally's atomics cost 0.18 ms at 1e6 bodies (H200, 2.61 against 2.43 ms without), the loop
-    over a pair's items that replaced them in the reserve pass (c814016) 1.4 ms: its threads
-    each read their own pair's items, uncoalesced and one after another
-    (benchmarks/results/h200_abb6af0_vs_08ad50f.json).
+    The tally's atomics cost the 1e6-body pile 0.95 ms on the H100 (3.44 against 2.49 ms
+    without) and about 0.18 ms on the H200; the loop over a pair's items that replaced them in the
+    reserve pass (c814016) cost 1.1 to 1.4 ms: its threads each read their own pair's items,
+    uncoalesced and one after another (benchmarks/results/h100_d367c29_vs_abb6af0.json,
+    h200_abb6af0_vs_08ad50f.json).
     Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
     blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
     0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""

@@ -70,8 +70,9 @@ def test_sigma_t_for_target_flexural_strength():
 
 
 def test_mixed_bond_precision_gives_the_same_calibration():
-    """The bond kernel's `mixed` precision (float32 per-point work, the default) leaves the calibrated beam
-    properties where float64 puts them: same flexural modulus and strength, same failure."""
+    """The bond kernel's `mixed` precision (float32 per-point work, the default) leaves the
+    calibrated beam properties where float64 puts them: same flexural modulus and strength, same
+    failure."""
     mat = bond_material(sigma_t=0.6e6, cohesion=0.6e6)
     a = three_point_bending(mat, "moment", **BEAM, bond_precision="float64")
     b = three_point_bending(mat, "moment", **BEAM, bond_precision="mixed")
