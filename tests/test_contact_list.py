@@ -183,3 +183,7 @@ def test_captured_blocks_list_as_direct_steps(device):
     assert 0 < lists_graph < 30 and 0 < lists_direct < 30  # lists are made, and kept
     assert np.abs(direct.state.f.numpy()).max() > 1.0  # in contact
     np.testing.assert_allclose(graph.state.x.numpy(), direct.state.x.numpy(), rtol=0, atol=1e-12)
+    for sim, _ in out:  # the pairs' edge-pair tallies are back to zero after every step (so a
+        c = sim.collision  # checkpoint leaves them out), though the last step tallied edge pairs
+        assert c.hist[c.parity].used.numpy()[1] > 0
+        assert not c.edge_work.tally.numpy().any()
