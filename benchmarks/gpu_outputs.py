@@ -90,10 +90,10 @@ def main():
     sim, _ = build_simulator(pour, dev)
     sim.run(100)
     wp.synchronize_device(dev)
-    t0 = time.perf_counter()
-    sim.run(n)
+    t0, s0 = time.perf_counter(), sim.steps_done
+    sim.run(n)  # whole graph blocks on a GPU: count the steps that ran
     wp.synchronize_device(dev)
-    bare = n / (time.perf_counter() - t0)
+    bare = (sim.steps_done - s0) / (time.perf_counter() - t0)
     t0 = time.perf_counter()
     sp = run_scene(pour, tmp / "pour", device=dev, steps=n, progress=False, usd=usd)
     total = n / (time.perf_counter() - t0)
@@ -130,10 +130,10 @@ def main():
     sim2 = scene.simulator(device=dev, max_pairs_per_body=24)
     sim2.run(100)
     wp.synchronize_device(dev)
-    t0 = time.perf_counter()
+    t0, s0 = time.perf_counter(), sim2.steps_done
     sim2.run(a.ship_steps)
     wp.synchronize_device(dev)
-    bare = a.ship_steps / (time.perf_counter() - t0)
+    bare = (sim2.steps_done - s0) / (time.perf_counter() - t0)
     rows.append(("ship example, bare Simulator.run", f"{bare:.0f} steps/s"))
     out["ship"]["bare_steps_per_s"] = bare
 
