@@ -21,6 +21,15 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "examples"))
 
 
+def bare_rate(sim, n: int, dev) -> float:
+    """Steps/s of sim.run(n) alone, over the steps that ran (whole graph blocks on a GPU)."""
+    wp.synchronize_device(dev)
+    t0, s0 = time.perf_counter(), sim.steps_done
+    sim.run(n)
+    wp.synchronize_device(dev)
+    return (sim.steps_done - s0) / (time.perf_counter() - t0)
+
+
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--floes", type=int, default=100_000)
@@ -89,11 +98,7 @@ def main():
     n = 5000
     sim, _ = build_simulator(pour, dev)
     sim.run(100)
-    wp.synchronize_device(dev)
-    t0, s0 = time.perf_counter(), sim.steps_done
-    sim.run(n)  # whole graph blocks on a GPU: count the steps that ran
-    wp.synchronize_device(dev)
-    bare = (sim.steps_done - s0) / (time.perf_counter() - t0)
+    bare = bare_rate(sim, n, dev)
     t0 = time.perf_counter()
     sp = run_scene(pour, tmp / "pour", device=dev, steps=n, progress=False, usd=usd)
     total = n / (time.perf_counter() - t0)
@@ -129,11 +134,7 @@ def main():
     # the same steps without the runner, for the overhead
     sim2 = scene.simulator(device=dev, max_pairs_per_body=24)
     sim2.run(100)
-    wp.synchronize_device(dev)
-    t0, s0 = time.perf_counter(), sim2.steps_done
-    sim2.run(a.ship_steps)
-    wp.synchronize_device(dev)
-    bare = (sim2.steps_done - s0) / (time.perf_counter() - t0)
+    bare = bare_rate(sim2, a.ship_steps, dev)
     rows.append(("ship example, bare Simulator.run", f"{bare:.0f} steps/s"))
     out["ship"]["bare_steps_per_s"] = bare
 
