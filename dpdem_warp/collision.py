@@ -235,6 +235,7 @@ class CollisionPipeline:
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
+        work.passing.n.zero_()  # the count queues with atomics: emptied before its launch, not by a thread of it
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])

@@ -311,21 +311,22 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
                      workers: int):
     """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes as
     bits; an item with a pass takes its place in its pair's range from the pair's tally and is
-    queued for the write pass. Thread 0 also empties this step's edge family, screened vertex
-    entries and queue of passing items, which the following passes fill.
+    queued for the write pass (its queue emptied before the launch: CollisionPipeline.contact).
+    Thread 0 also empties this step's edge family and screened vertex entries, which later passes
+    fill.
     The tally's atomics cost the 1e6-body pile 0.95 ms on the H100 (3.44 against 2.49 ms
-    without) and about 0.18 ms on the H200; the loop over a pair's items that replaced them in the
-    reserve pass (c814016) cost 1.1 to 1.4 ms: its threads each read their own pair's items,
+    without; on the H200, 08ad50f's count with the same atomics on e_count took 2.61 ms against
+    2.43 without); the loop over a pair's items that replaced them in the reserve pass (c814016)
+    cost 1.1 ms (H100) to 1.4 ms (H200): its threads each read their own pair's items,
     uncoalesced and one after another (benchmarks/results/h100_d367c29_vs_abb6af0.json,
     h200_abb6af0_vs_08ad50f.json).
     Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
     blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
     0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
-    if i == 0:
+    if i == 0:  # their adds are in later launches (reserve_edge_pairs, screen_vertex_entries)
         hist.used[1] = 0
         hist.used[2] = 0
-        work.passing.n[0] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         neb = geom.edge_count[it.p.sb]
