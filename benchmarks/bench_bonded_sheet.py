@@ -132,9 +132,8 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
         sim.run(args.block)
         phase.drain()
     wp.synchronize_device(dev)
-    # the steps that ran: with graphs, run() goes in whole blocks of min(--block, rebuild interval)
-    # steps, so run(50) makes 60 at the default interval of 20 (before 2026-12-13 this divided by
-    # blocks * --block: GPU rows 1.2x too slow)
+    # the steps that ran: with graphs (CPU graphs too), run() goes in whole blocks of
+    # min(--block, rebuild interval) steps, so run(50) makes 60 at the default interval of 20
     steps = sim.steps_done - steps0
     t_step = (time.perf_counter() - t0) / steps
     out = dict(order=order, precision=precision, elements=n_el, bonds=phase.n_bonds, bond_points=n_pts,

@@ -1,14 +1,15 @@
 """Bond strain precision against speed (SPEC §7): the representations a bonded step could use,
 measured on a level-ice sheet moved far from the origin. A study, not a test: the product uses
-`f64` by default and offers `mixed` (kernels/bond.py), and tests/test_bonds.py pins the
+`mixed` by default and offers `f64` (kernels/bond.py), and tests/test_bonds.py pins the
 rigid-motion strain of both below 1e-9.
 
 Options, each giving every bond point's relative displacement d = p_j − p_i (body-i frame) and
 its strains ε_n = d·n / L_c, ε_t = |d − (d·n) n| / L_c with the bisector normal n:
   f64        poses float64, the relative transform of the bond (q_rel = q_i⁻¹ q_j q_ji,
-             δ = R_iᵀ(x_j − x_i) + R_iᵀ R_j t_ji) and the points in float64: the product;
+             δ = R_iᵀ(x_j − x_i) + R_iᵀ R_j t_ji) and the points in float64: the product's
+             `precision="float64"`;
   mixed      poses float64, q_rel and δ formed in float64, then the per-point work in float32
-             (the product's `precision="mixed"`, BondSet.finalize);
+             (the product's default, `precision="mixed"`, BondSet.finalize);
   f32-rel    poses stored in float32, the same relative transform in float32;
   f32-world  poses stored in float32, each point carried to the world by both bodies
              (x + R p) and the two world points differenced (the naive form).
@@ -129,7 +130,7 @@ class Sheet:
     """The bonded sheet's bond arrays and its rest poses (float64, host)."""
 
     def __init__(self, cells: int, device: str):
-        s = build(cells, device, "hex", "morton", "moment", 0.0)
+        s = build(cells, device, "hex", "morton", "moment", 0.0, precision="float64")  # `f64` is checked against it
         self.device = device
         self.phase, self.state = s["phase"], s["state"]
         self.n_bodies = s["model"].n_bodies

@@ -84,7 +84,7 @@ def test_refuses_other_scene_dt_and_garbage(cfg, tmp_path):
         load_checkpoint(tmp_path / "other.h5")
     with pytest.raises(CheckpointError, match="no checkpoint"):
         load_checkpoint(tmp_path / "missing.h5")
-    # another format version (2 added the edge-pair item ranges): refused by name, either way
+    # another format version (3 dropped the edge-pair item ranges of 2): refused by name, either way
     for version, age in ((FORMAT_VERSION - 1, "older"), (FORMAT_VERSION + 1, "newer")):
         with h5py.File(tmp_path / "ck.h5", "r+") as f:
             f.attrs["format_version"] = version

@@ -386,6 +386,26 @@ def _pulled_sheet():
     return scene, sim
 
 
+def test_add_sheet_bond_precision_reaches_the_bond_phase():
+    """add_sheet's bond_precision: checked when the sheet is added (before any build), and the
+    bond phase the simulator gets runs that precision (the default: mixed)."""
+    from dpdem_warp.api import ApiError, Scene
+    from dpdem_warp.bonds import BondMaterial, BondPhase
+    from dpdem_warp.sheet import square_sheet
+
+    def sheet(**kw):
+        scene = Scene("sheet", gravity=(0.0, 0.0, 0.0))
+        ice = scene.material("ice", density=900.0, young=5e9, restitution=0.5)
+        scene.add_sheet(square_sheet(2.0, 1.0, 1.0, 1.0, z_bottom=-0.5), ice, 0.02,
+                        bonds=BondMaterial(young=5e9, poisson=0.3, sigma_t=0.6e6, cohesion=0.6e6), **kw)
+        return [p for p in scene.simulator("cpu").phases if isinstance(p, BondPhase)][0]
+
+    assert sheet().precision == "mixed"
+    assert sheet(bond_precision="float64").precision == "float64"
+    with pytest.raises(ApiError, match=r"bond_precision='half' must be one of \('float64', 'mixed'\)"):
+        sheet(bond_precision="half")
+
+
 def test_bond_phase_outputs_and_bit_identical_resume(tmp_path):
     from dpdem_warp.api import run
 
