@@ -8,8 +8,13 @@ lane order), and one thread per body issues the six float64 atomics. On the CPU,
 a launch's threads one after another, it is a plain add in thread order, as wp.atomic_add is
 there: CPU results are unchanged and reproducible.
 
-The two snippets share their grouping code (match, shuffle loop, leader) but not their types; it
-is kept written out in each, as it ran on the H100, rather than generated from one template.
+``add_count`` does the same for integer counts that reserve places in a queue or range: the
+warp's threads with the same index add once, and each gets its place in lane order. The vertex
+screen's queue uses it (contact_candidates.screen_vertex_entries).
+
+The snippets share their grouping code (match, shuffle loop, leader) but not their types or
+results; it is kept written out in each, as it ran on the H100, rather than generated from one
+template.
 
 The sums are a different association of the same terms than one atomic per thread; on CUDA the
 atomics' order already varies run to run (WARP-NOTES.md), so nothing reproducible is lost.
@@ -79,4 +84,41 @@ _ADD_SCALAR = """
 @wp.func_native(_ADD_SCALAR)
 def add_scalar(a: wp.array(dtype=wp.float64), index: int, value: wp.float64):
     """a[index] += value, summed over the warp's threads per index first."""
+    ...
+
+
+_ADD_COUNT = """
+#if defined(__CUDA_ARCH__)
+    const unsigned int active = __activemask();
+    const unsigned int peers = __match_any_sync(active, index);
+    const int lane = threadIdx.x & 31;
+    const int leader = __ffs(peers) - 1;
+    int before = 0, total = 0;
+    unsigned int rest = peers;
+    while (rest) {
+        const int src = __ffs(rest) - 1;
+        rest &= rest - 1;
+        const int v = __shfl_sync(peers, value, src);
+        if (src < lane)
+            before += v;
+        total += v;
+    }
+    int base = 0;
+    if (lane == leader && total != 0)
+        base = atomicAdd(&wp::index(a, index), total);
+    return __shfl_sync(peers, base, leader) + before;
+#else
+    int& slot = wp::index(a, index);
+    const int old = slot;
+    slot += value;
+    return old;
+#endif
+"""
+
+
+@wp.func_native(_ADD_COUNT)
+def add_count(a: wp.array(dtype=wp.int32), index: int, value: int) -> int:
+    """a[index] += value; returns the value before this thread's share (its place in a range
+    reserved there). On CUDA the warp's threads with the same index add once, in lane order; on
+    the CPU, a plain add in thread order, as wp.atomic_add is there."""
     ...

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from dpdem_warp.kernels.accumulate import add_scalar, add_wrench
+from dpdem_warp.kernels.accumulate import add_count, add_scalar, add_wrench
 
 N_ITEMS = 5000
 
@@ -68,3 +68,52 @@ def test_aggregated_adds_sum_every_contribution(device, pattern, workers):
     # bodies no thread added to are untouched
     untouched = np.setdiff1d(np.arange(n_bodies), body[m])
     assert np.array_equal(f.numpy()[untouched], f0[untouched])
+
+
+@wp.kernel
+def reserve_places(index: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32),
+                   tally: wp.array(dtype=wp.int32), place: wp.array(dtype=wp.int32), workers: int):
+    i = wp.tid()
+    while i < index.shape[0]:
+        place[i] = add_count(tally, index[i], count[i])
+        i += workers
+
+
+@pytest.mark.parametrize("pattern", ["runs", "distinct", "few"])
+@pytest.mark.parametrize("workers", [N_ITEMS, 333])
+def test_aggregated_count_gives_disjoint_places(device, pattern, workers):
+    """add_count, as the vertex screen takes places in its queue (all threads on a
+    few indices: "few") and as a count would in per-pair ranges ("runs"): every index's tally
+    ends at the sum of its counts (exact: integers), and the places its threads got are the
+    starts of disjoint runs that tile [start, start + sum). On the CPU the places are the
+    running sums in thread order."""
+    if not wp.get_device(device).is_cuda and workers != N_ITEMS:
+        pytest.skip("the CPU launch is one looping thread whatever the GPU thread count")
+    rng = np.random.default_rng(4)
+    n_idx = 400
+    if pattern == "runs":  # runs of 1..8 items per pair, as a pair's edge items
+        index = np.repeat(rng.integers(0, n_idx, N_ITEMS), rng.integers(1, 9, N_ITEMS))[:N_ITEMS]
+    elif pattern == "distinct":
+        index = rng.permutation(N_ITEMS) % n_idx
+    else:
+        index = rng.integers(0, 3, N_ITEMS)
+    count = np.where(rng.random(N_ITEMS) < 0.6, 0, rng.integers(1, 6, N_ITEMS))  # most items pass nothing
+    start = rng.integers(0, 50, n_idx)  # adds onto what is there
+    tally = wp.array(start.astype(np.int32), dtype=wp.int32, device=device)
+    place = wp.zeros(N_ITEMS, dtype=wp.int32, device=device)
+    w = workers if wp.get_device(device).is_cuda else 1
+    arr = lambda a: wp.array(a.astype(np.int32), dtype=wp.int32, device=device)
+    wp.launch(reserve_places, w, [arr(index), arr(count), tally, place, w], device=device)
+    got = place.numpy()
+    want_total = start + np.bincount(index, weights=count, minlength=n_idx).astype(np.int64)
+    assert np.array_equal(tally.numpy(), want_total)
+    for k in range(n_idx):
+        mine = np.flatnonzero((index == k) & (count > 0))
+        order = np.argsort(got[mine], kind="stable")
+        runs = count[mine][order]
+        assert np.array_equal(got[mine][order], start[k] + np.cumsum(runs) - runs)
+    if not wp.get_device(device).is_cuda:  # in thread order
+        running = start.astype(np.int64).copy()
+        for i in range(N_ITEMS):
+            assert got[i] == running[index[i]]
+            running[index[i]] += count[i]
