@@ -11,8 +11,8 @@ from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list,
-                                         list_sub_contacts, reserve_edge_pairs, screen_vertex_entries,
-                                         write_edge_pairs)
+                                         list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
+                                         screen_vertex_entries, write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, loop_workers
 
@@ -102,15 +102,19 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
-        self.edge_work = EdgeWork()  # one item per (kept pair, candidate edge of A); sized as the edge family
-        for name, dtype in (("slot", wp.int32), ("edge", wp.int32), ("passed", wp.uint64), ("offset", wp.int32)):
-            setattr(self.edge_work, name, wp.zeros(e_cap, dtype=dtype, device=dev))
+        # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
+        # of B); each list sized as the edge family
+        self.edge_work = EdgeWork()
+        for name in ("slot", "edge", "cross_edge", "place"):
+            setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.edge_work.passing = SlotList()
-        self.edge_work.passing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
-        self.edge_work.passing.n = wp.zeros(1, dtype=wp.int32, device=dev)
+        for name in ("crossing", "passing"):
+            queue = SlotList()
+            queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+            queue.n = wp.zeros(1, dtype=wp.int32, device=dev)
+            setattr(self.edge_work, name, queue)
         self.workers = loop_workers(dev)  # the per-step pair and sub-contact kernels loop over their lists
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
@@ -235,8 +239,10 @@ class CollisionPipeline:
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
-        work.passing.n.zero_()  # the count queues with atomics: emptied before its launch, not by a thread of it
-        launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
+        work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
+        work.passing.n.zero_()
+        launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
+        launch(planes_edge_pairs, items, [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
         launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
         launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
@@ -272,8 +278,8 @@ class CollisionPipeline:
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
-        # the edge-pair work list (per item slot, edge, passed bits, offset, passing index; per slot
-        # B's candidate bits and the tally), the bonds' slots, the reference poses and bounds
-        # of the motion check
+        # the edge-pair work lists (per item slot and edge; per crossing entry its item, edge and,
+        # when it passes, its passing index and place; per slot B's candidate bits and the tally),
+        # the bonds' slots, the reference poses and bounds of the motion check
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
                    + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 12 + self.handover.bond_slot.shape[0] * 4 + n * 120)

@@ -204,7 +204,8 @@ class Simulator:
         if e[kc.ERR_PAIR_OVERFLOW]:
             raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
                                   f"more than max_pairs_per_body={self.collision.M}; raise it")
-        work = "edge-pair work list overflow ({} items, one per candidate edge of a touching pair)"
+        work = ("edge-pair work list overflow ({} items, one per candidate edge of a touching pair, or as many "
+                "crossing edge pairs)")
         overflows = ((1, "vertex", "vertex", "sub-contact list overflow (vertex family, {} entries)"),
                      (2, "edge", "edge", "sub-contact list overflow (edge family, {} entries)"),
                      (kc.ERR_EDGE_WORK_BIT, "edge_work", "edge", work))

@@ -3,21 +3,22 @@ touch, listed for the per-feature force kernels (contact.vertex_contact_forces a
 contact.edge_contact_forces). Features that cannot touch are dropped by exact tests: a vertex
 with an outside bit (farther than the gap outside one face plane of the other body), an edge of B
 whose two ends share an outside plane of A, edges out of the other body's bounding reach, and edge
-pairs whose closest points are not interior to both edges or lie outside face planes as
-edge_pair_may_touch states.
+pairs whose closest points are not interior to both edges (edge_vs_edge) or lie outside face
+planes as planes_allow states: the exact pre-tests of contact.edge_sub_contact.
 
-Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
+Five launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
 loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex candidates,
 candidate edges of both bodies, one work item per candidate edge of A), count_edge_pairs (thread
-per item: its passing edges of B, as bits, its place among its pair's passes from the pair's
-running tally, the item queued when it has a pass), reserve_edge_pairs (thread per pair: the
-range in the pool from the tally, which it zeroes for the next step, and the pair's stiffness sum
-zeroed) and write_edge_pairs (thread per item with a pass, about 1 in 8). A pair's entries of
-one family stay contiguous, in no particular order (contact.previous_entry searches them).
+per item: edge_vs_edge against its candidate edges of B; the crossing pairs queued),
+planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates: planes_allow, and for a pass
+its place among its pair's passes from the pair's running tally), reserve_edge_pairs (thread per
+pair: the range in the pool from the tally, which it zeroes for the next step, and the pair's
+stiffness sum zeroed) and write_edge_pairs (thread per passing pair). A pair's entries of one
+family stay contiguous, in no particular order (contact.previous_entry searches them).
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
 distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
-other side of the history buffer. Every step runs the three edge-pair passes on the kept items
+other side of the history buffer. Every step runs the four edge-pair passes on the kept items
 (the edge-pair tests are not distance tests, so they are not widened) and screen_vertex_entries,
 which passes on the listed vertex sub-contacts within the gap of every face plane."""
 import warp as wp
@@ -100,19 +101,21 @@ def write_entry(hist: History, e: int, slot: int, k: int):
 
 @wp.struct
 class EdgeWork:
-    """Work list of the edge-pair listing: one item per (pair, candidate edge of A), so that the
-    edge_vs_edge tests of a pair are spread over threads. Per pair slot, near_b holds the
-    candidate edges of B (bits, edges < EDGE_BITS) and tally the edge pairs its items passed."""
+    """Work lists of the edge-pair tests: one item per (pair, candidate edge of A), so that the
+    edge_vs_edge tests of a pair are spread over threads, and one entry per crossing (item, edge
+    of B), so that the planes tests are too. Per pair slot, near_b holds the candidate edges of
+    B (bits, edges < EDGE_BITS) and tally the edge pairs that passed so far this step."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
-    passed: wp.array(dtype=wp.uint64)  # per item: bit eb set when (ea, eb) passed (eb < EDGE_BITS)
-    offset: wp.array(dtype=wp.int32)  # per item: its first entry within the pair's edge range
     near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
-    tally: wp.array(dtype=wp.int32)  # per pair slot: edge pairs passed so far this step (the count
+    tally: wp.array(dtype=wp.int32)  # per pair slot: edge pairs passed so far this step (the planes
     # pass adds, the reserve pass reads it and zeroes it, so it is zero outside those two passes)
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
-    passing: SlotList  # the items with a passed pair (`slot` holds item indices; n zeroed before)
+    crossing: SlotList  # per crossing pair: its item (`slot` holds item indices; n zeroed before the count)
+    cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
+    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: crossing indices)
+    place: wp.array(dtype=wp.int32)  # per passing pair: its entry within the pair's edge range
 
 
 @wp.func
@@ -142,7 +145,7 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
     reach_a = bounding_reach(geom, sa, gap)
     reach_b = bounding_reach(geom, sb, gap)
     bits_b = wp.uint64(0)  # B's candidate edges: not wholly outside a plane of A, within A's reach
-    bit = wp.uint64(1)  # of edge eb (bits are walked with a running mask, see bit_pairs)
+    bit = wp.uint64(1)  # of edge eb (bits are walked with a running mask, see crossing_bits)
     for eb in range(wp.min(geom.edge_count[sb], EDGE_BITS)):
         if (ob.edges & bit) == wp.uint64(0) and edge_in_reach(geom, sb, eb, p.fr.t_ab, reach_a):
             bits_b = bits_b | bit
@@ -235,54 +238,18 @@ def planes_allow(geom: ShapeGeometry, it: EdgeItem, eh: EdgeHit) -> bool:
 
 
 @wp.func
-def edge_pair_may_touch(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
-    """Exact pre-tests of contact.edge_sub_contact for A's edge and edge eb of B: the closest
-    points are interior to both edges (edge_vs_edge; about 1 in 7 candidate pairs of a dense pile
-    pass) and planes_allow (drops 60% of what the first keeps)."""
-    eh = b_edge_hit(geom, it, eb)
-    if eh.valid == 0:
-        return False
-    return planes_allow(geom, it, eh)
-
-
-@wp.func
-def far_edge_pairs(geom: ShapeGeometry, it: EdgeItem, hist: History, e: int, end: int, k0: int) -> int:
-    """Edges of B past EDGE_BITS (no candidate bits): the reach test, then edge_pair_may_touch,
-    one by one. Counts the pairs that pass; with end > e also writes them from entry e on (up to
-    end)."""
-    sa = it.p.sa
-    sb = it.p.sb
-    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[sb])
-    n = int(0)
-    for eb in range(EDGE_BITS, geom.edge_count[sb]):
-        if edge_in_reach(geom, sb, eb, it.p.fr.t_ab, reach_a) and edge_pair_may_touch(geom, it, eb):
-            if e + n < end:
-                write_entry(hist, e + n, it.slot, k0 + eb)
-            n += 1
-    return n
-
-
-@wp.func
-def bit_pairs(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
-    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may touch A's edge
-    (edge_pair_may_touch), in two passes: edge_vs_edge over the candidates, then planes_allow over
-    those that pass, the k-th of each thread together, so that the face loops of a GPU warp's
-    threads run in step (one pass took a face loop at every edge where any thread passed). Both
-    passes walk only the set bits (BitWalk): on the CPU, 1e4 pile, the count took 18.6 ms against
-    22.0 when the first pass stepped through every edge index up to the last candidate."""
+def crossing_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B whose closest points with A's edge
+    are interior to both (edge_vs_edge; about 1 in 8 candidates of a dense pile), walking only the
+    set bits (BitWalk): on the CPU, 1e4 pile, the count took 18.6 ms against 22.0 when it stepped
+    through every edge index up to the last candidate."""
     crossing = wp.uint64(0)
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
         if b_edge_hit(geom, it, c.index).valid != 0:
             crossing = crossing | c.mask
         c = bit_walk_next(c)
-    passed = wp.uint64(0)
-    w = bit_walk(crossing)
-    while w.rest != wp.uint64(0):
-        if planes_allow(geom, it, b_edge_hit(geom, it, w.index)):
-            passed = passed | w.mask
-        w = bit_walk_next(w)
-    return passed
+    return crossing
 
 
 @wp.func
@@ -296,32 +263,22 @@ def bit_count(bits: wp.uint64) -> int:
 
 
 @wp.func
-def write_bit_pairs(hist: History, slot: int, passed: wp.uint64, e: int, end: int, k0: int) -> int:
-    """Write the pairs of the passed bits from entry e on (up to end); returns the next entry."""
-    out = e
-    w = bit_walk(passed)
-    while w.rest != wp.uint64(0):
-        if out < end:
-            write_entry(hist, out, slot, k0 + w.index)
-        out += 1
-        w = bit_walk_next(w)
-    return out
+def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
+    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's edge."""
+    sa = it.p.sa
+    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb])
+    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
 
 
 @wp.kernel(cuda_max_registers=64)
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
-                     workers: int):
-    """Items of the edge-pair work list: test (ea, eb) over B's candidate edges, keep the passes as
-    bits; an item with a pass takes its place in its pair's range from the pair's tally and is
-    queued for the write pass (its queue emptied before the launch: CollisionPipeline.contact).
-    Thread 0 also empties this step's edge family and screened vertex entries, which later passes
-    fill.
-    The tally's atomics cost the 1e6-body pile 0.95 ms on the H100 (3.44 against 2.49 ms
-    without; on the H200, 08ad50f's count with the same atomics on e_count took 2.61 ms against
-    2.43 without); the loop over a pair's items that replaced them in the reserve pass (c814016)
-    cost 1.1 ms (H100) to 1.4 ms (H200): its threads each read their own pair's items,
-    uncoalesced and one after another (benchmarks/results/h100_d367c29_vs_abb6af0.json,
-    h200_abb6af0_vs_08ad50f.json).
+                     errors: wp.array(dtype=wp.int32), workers: int):
+    """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
+    the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
+    emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
+    empties this step's edge family and screened vertex entries, which later passes fill.
+    The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
+    face loops as long as its lane with the most crossings (a pile's items have 0 to 6).
     Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
     blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
     0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
@@ -332,34 +289,68 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         neb = geom.edge_count[it.p.sb]
-        passed = bit_pairs(geom, it, work.near_b[it.slot])
-        n = bit_count(passed)
-        if neb > EDGE_BITS:
-            n += far_edge_pairs(geom, it, hist, 0, 0, 0)
-        work.passed[i] = passed
-        if n > 0:
-            work.offset[i] = wp.atomic_add(work.tally, it.slot, n)
-            work.passing.slot[wp.atomic_add(work.passing.n, 0, 1)] = i
+        bits = crossing_bits(geom, it, work.near_b[it.slot])
+        n = bit_count(bits)
+        for eb in range(EDGE_BITS, neb):
+            if far_crossing(geom, it, eb):
+                n += 1
+        k = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
+        end = wp.min(k + n, work.cross_edge.shape[0])
+        if k + n > end:
+            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
+        w = bit_walk(bits)
+        while w.rest != wp.uint64(0):
+            if k < end:
+                work.crossing.slot[k] = i
+                work.cross_edge[k] = w.index
+            k += 1
+            w = bit_walk_next(w)
+        for eb in range(EDGE_BITS, neb):
+            if far_crossing(geom, it, eb):
+                if k < end:
+                    work.crossing.slot[k] = i
+                    work.cross_edge[k] = eb
+                k += 1
         i += workers
+
+
+@wp.kernel
+def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, workers: int):
+    """Crossing pairs of the count: planes_allow; a pair that passes takes its place in its pair
+    slot's range from the slot's tally and is queued (work.passing, emptied before the count) for
+    the write pass. The places follow the crossing queue, so on the CPU a pair's entries come in
+    item order, then B's edge order."""
+    j = wp.tid()
+    while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
+        i = work.crossing.slot[j]
+        eb = work.cross_edge[j]
+        it = edge_item(geom, bodies, pairs, work, i)
+        allowed = planes_allow(geom, it, b_edge_hit(geom, it, eb))
+        one = wp.where(allowed, 1, 0)
+        place = add_count(work.tally, it.slot, one)  # every thread: the warp adds once per pair
+        q = add_count(work.passing.n, 0, one)
+        if allowed:
+            work.passing.slot[q] = j
+            work.place[q] = place
+        j += workers
 
 
 @wp.kernel
 def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
                      workers: int):
-    """Items of the edge-pair work list with a passed pair: write those into the pair's range."""
-    j = wp.tid()
-    while j < work.passing.n[0]:
-        i = work.passing.slot[j]
+    """Edge pairs that passed both tests: each into its place in its pair's range (up to the
+    range's end, which the reserve pass cut on overflow)."""
+    q = wp.tid()
+    while q < work.passing.n[0]:
+        j = work.passing.slot[q]
+        i = work.crossing.slot[j]
         slot = work.slot[i]
         sa = bodies.shape[slot / pairs.max_per_body]
         sb = bodies.shape[pairs.other[slot]]
-        neb = geom.edge_count[sb]
-        end = hist.e_start[slot] + hist.e_count[slot]
-        k0 = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * neb
-        e = write_bit_pairs(hist, slot, work.passed[i], hist.e_start[slot] + work.offset[i], end, k0)
-        if neb > EDGE_BITS:
-            far_edge_pairs(geom, edge_item(geom, bodies, pairs, work, i), hist, e, end, k0)
-        j += workers
+        if work.place[q] < hist.e_count[slot]:
+            k = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * geom.edge_count[sb] + work.cross_edge[j]
+            write_entry(hist, hist.e_start[slot] + work.place[q], slot, k)
+        q += workers
 
 
 @wp.kernel

@@ -501,11 +501,19 @@ def test_sub_contact_list_overflow_raises(run):
         what = "vertex family" if family == "vertex" else "edge-pair work list"
         with pytest.raises(SimulationError, match=f"{what}.*{family}_candidates_per_body"):
             sim.check()
+    # the crossing queue alone (pairs of edges that passed edge_vs_edge): flagged as the work list
+    sim, _, _ = build_simulator(pairs, run["device"])
+    sim.collision.edge_work.cross_edge = wp.zeros(4, dtype=wp.int32, device=run["device"])
+    sim.step()
+    assert sim.collision.errors.numpy()[kc.ERR_POOL_OVERFLOW] == kc.ERR_EDGE_WORK_BIT
+    with pytest.raises(SimulationError, match="edge-pair work list.*edge_candidates_per_body"):
+        sim.check()
     # the edge family alone: a work list that holds every item, a pool of one entry per body
     sim, _, _ = build_simulator(pairs, run["device"], edge_candidates_per_body=1)
     work, cap = sim.collision.edge_work, 64 * sim.model.n_bodies
-    for name in ("slot", "edge", "passed", "offset"):
-        setattr(work, name, wp.zeros(cap, dtype=getattr(work, name).dtype, device=run["device"]))
+    for name in ("slot", "edge", "cross_edge", "place"):
+        setattr(work, name, wp.zeros(cap, dtype=wp.int32, device=run["device"]))
+    work.crossing.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
     work.passing.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
     sim.step()
     assert sim.collision.errors.numpy()[kc.ERR_POOL_OVERFLOW] == 2
