@@ -24,7 +24,7 @@ class CollisionPipeline:
     list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
     per body; vertex_candidates_per_body, edge_candidates_per_body: entries per body of the
     per-step sub-contact list (it holds the tangential history too; pool = N × each, per family);
-    the edge one also sizes the edge-pair work list (contact_candidates.EdgeWork).
+    the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items, crossings).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     list_margin [m]: the sub-contact list (the pairs kept by the cull, their vertex sub-contacts
     and candidate edges) is made with every exclusion test widened by it and kept until a point
