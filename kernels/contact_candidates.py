@@ -278,10 +278,12 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
     empties this step's edge family and screened vertex entries, which later passes fill.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
-    face loops as long as its lane with the most crossings (a pile's items have 0 to 6).
-    Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
-    blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
-    0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
+    face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
+    on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
+    against 3.45 for this kernel with the planes loop (benchmarks/results/h100_planes_pass_vs_1b9031f.json).
+    Capped at 64 registers (ptxas sm_90: 84/120 B of spills): with the planes loop, on the H100,
+    1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
+    (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
     if i == 0:  # their adds are in later launches (reserve_edge_pairs, screen_vertex_entries)
         hist.used[1] = 0
