@@ -242,9 +242,9 @@ class CollisionPipeline:
         work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
         work.passing.n.zero_()
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
-        launch(planes_edge_pairs, items, [geom, bodies, self.pairs, work])
+        launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
-        launch(write_edge_pairs, items, [geom, bodies, self.pairs, work, h_out])
+        launch(write_edge_pairs, work.place.shape[0], [geom, bodies, self.pairs, work, h_out])
         launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
