@@ -153,6 +153,13 @@ def point_law(mixed: bool):
 POINT_LAW = {m: point_law(m) for m in (False, True)}  # by `mixed` (also benchmarks/bench_precision.py)
 
 
+@wp.func
+def point_energy(law: BondLaw, area: wp.float64, inv_lc: wp.float64, sigma: wp.float64,
+                 tau: wp.vec3d) -> wp.float64:
+    """Elastic energy of one bond point [J]: ½ A L_c (σ²/D11 + |τ⃗|²/D22)."""
+    return HALF * area / inv_lc * (sigma * sigma / law.d11 + wp.dot(tau, tau) / law.d22)
+
+
 def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
     """The bond kernel of one placement, output and precision: ``extrapolate`` (the ``moment``
     placement's corner check, module docstring) and ``diagnostics`` (per-point output into
@@ -247,8 +254,7 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
                     diag.strain[g] = wp.vec2d(s64 / law.d11, wp.length(tv64) / law.d22)
                     diag.force[g] = wp.quat_rotate(qi, wp.vec3d(f))
                     diag.pos[g] = xi + wp.quat_rotate(qi, wp.vec3d(p))
-                    diag.energy[g] = HALF * wp.float64(ak) / wp.float64(inv_lc) * (s64 * s64 / law.d11
-                                                                                  + wp.dot(tv64, tv64) / law.d22)
+                    diag.energy[g] = point_energy(law, wp.float64(ak), wp.float64(inv_lc), s64, tv64)
         if wp.static(diagnostics):
             diag.normal[b] = wp.quat_rotate(qi, wp.vec3d(nb))
 
@@ -303,8 +309,6 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
                     if slot < log.capacity:
                         p = V(B.point[p0 + k])
                         d_f, s_f, t_f = point_stress_s(d11, d22, p, delta, qv, qw2, nb, inv_lc)
-                        s_f64 = wp.float64(s_f)
-                        t_f64 = wp.vec3d(t_f)
                         log.step[slot] = step[0]
                         log.bond[slot] = b
                         log.point[slot] = k
@@ -312,8 +316,8 @@ def bond_force_kernel(extrapolate: bool, diagnostics: bool, mixed: bool):
                         log.pos[slot] = xi + wp.quat_rotate(qi, wp.vec3d(p))
                         log.sigma[slot] = wp.float64(sf)
                         log.tau[slot] = wp.float64(tf)
-                        log.energy[slot] = HALF * wp.float64(B.area[p0 + k]) / wp.float64(inv_lc) * (
-                            s_f64 * s_f64 / law.d11 + wp.dot(t_f64, t_f64) / law.d22)
+                        log.energy[slot] = point_energy(law, wp.float64(B.area[p0 + k]), wp.float64(inv_lc),
+                                                        wp.float64(s_f), wp.vec3d(t_f))
         if lost > 0:
             B.mask[b] = new_mask
             left = B.intact[b] - lost
