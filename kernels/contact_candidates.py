@@ -269,47 +269,47 @@ def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
     return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
 
 
-@wp.func
-def queue_crossing(work: EdgeWork, k: int, i: int, eb: int, errors: wp.array(dtype=wp.int32)):
-    """Crossing pair (item i, edge eb of B) into place k of work.crossing; flagged past its end."""
-    if k < work.cross_edge.shape[0]:
-        work.crossing.slot[k] = i
-        work.cross_edge[k] = eb
-    else:
-        wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
-
-
 @wp.kernel(cuda_max_registers=64)
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
                      errors: wp.array(dtype=wp.int32), workers: int):
     """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
-    the crossing pairs (item, edge of B) go to work.crossing (emptied before the launch:
-    CollisionPipeline.contact), for planes_edge_pairs: those of the candidate bits with one add
-    per item, the edges past EDGE_BITS (tested for reach here, one by one) with one add each. Thread 0 also
+    the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
+    emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
     empties this step's edge family and screened vertex entries, which later passes fill.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
-    face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
-    on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
-    against 3.45 for this kernel with the planes loop (benchmarks/results/h100_planes_pass_vs_1b9031f.json).
-    Capped at 64 registers (ptxas sm_90: 20/24 B of spills): with the planes loop, on the H100,
-    1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
-    (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
+    face loops as long as its lane with the most crossings (a pile's items have 0 to 6).
+    Capped at 64 registers (116 uncapped; ptxas sm_90 then spills ~0.4 kB but fits four 256-thread
+    blocks per SM instead of two): on the H100, 1e5-body settled pile (e49af4e), 0.345 ms against
+    0.393 uncapped and 0.364 at 80 (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
     if i == 0:  # their adds are in later launches (reserve_edge_pairs, screen_vertex_entries)
         hist.used[1] = 0
         hist.used[2] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
+        neb = geom.edge_count[it.p.sb]
         bits = crossing_bits(geom, it, work.near_b[it.slot])
-        k = add_count(work.crossing.n, 0, bit_count(bits))  # every thread: the warp adds once
+        n = bit_count(bits)
+        for eb in range(EDGE_BITS, neb):
+            if far_crossing(geom, it, eb):
+                n += 1
+        k = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
+        end = wp.min(k + n, work.cross_edge.shape[0])
+        if k + n > end:
+            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
         w = bit_walk(bits)
         while w.rest != wp.uint64(0):
-            queue_crossing(work, k, i, w.index, errors)
+            if k < end:
+                work.crossing.slot[k] = i
+                work.cross_edge[k] = w.index
             k += 1
             w = bit_walk_next(w)
-        for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):  # shapes of more than 64 edges
+        for eb in range(EDGE_BITS, neb):
             if far_crossing(geom, it, eb):
-                queue_crossing(work, wp.atomic_add(work.crossing.n, 0, 1), i, eb, errors)
+                if k < end:
+                    work.crossing.slot[k] = i
+                    work.cross_edge[k] = eb
+                k += 1
         i += workers
 
 
