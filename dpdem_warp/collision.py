@@ -105,7 +105,7 @@ class CollisionPipeline:
         # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
         # of B); each list sized as the edge family
         self.edge_work = EdgeWork()
-        for name in ("slot", "edge", "cross_edge", "place"):
+        for name in ("slot", "edge", "cross_edge", "place", "feature"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
@@ -244,7 +244,7 @@ class CollisionPipeline:
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
         launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
-        launch(write_edge_pairs, work.place.shape[0], [geom, bodies, self.pairs, work, h_out])
+        launch(write_edge_pairs, work.place.shape[0], [work, h_out])
         launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
@@ -279,7 +279,7 @@ class CollisionPipeline:
         # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
         # the edge-pair work lists (per item slot and edge; per crossing entry its item, edge and,
-        # when it passes, its passing index and place; per slot B's candidate bits and the tally),
+        # when it passes, its pair slot, place and feature; per slot B's candidate bits and the tally),
         # the bonds' slots, the reference poses and bounds of the motion check
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
-                   + n * M * 24 + 2 * n * M * 4 + items * 24 + n * M * 12 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 24 + 2 * n * M * 4 + items * 28 + n * M * 12 + self.handover.bond_slot.shape[0] * 4 + n * 120)

@@ -113,8 +113,9 @@ class EdgeWork:
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     crossing: SlotList  # per crossing pair: its item (`slot` holds item indices; n zeroed before the count)
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
-    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: crossing indices)
+    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: their pair slots)
     place: wp.array(dtype=wp.int32)  # per passing pair: its entry within the pair's edge range
+    feature: wp.array(dtype=wp.int32)  # per passing pair: its feature index k (contact.History)
 
 
 @wp.func
@@ -329,26 +330,24 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
         place = add_count(work.tally, it.slot, one)  # every thread: the warp adds once per pair
         q = add_count(work.passing.n, 0, one)
         if allowed:
-            work.passing.slot[q] = j
+            work.passing.slot[q] = it.slot
             work.place[q] = place
+            work.feature[q] = (geom.vert_count[it.p.sa] + geom.vert_count[it.p.sb]
+                               + work.edge[i] * geom.edge_count[it.p.sb] + eb)
         j += workers
 
 
 @wp.kernel
-def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
-                     workers: int):
+def write_edge_pairs(work: EdgeWork, hist: History, workers: int):
     """Edge pairs that passed both tests: each into its place in its pair's range (up to the
-    range's end, which the reserve pass cut on overflow)."""
+    range's end, which the reserve pass cut on overflow). The planes pass queued the pair slot,
+    place and feature of each, so this pass reads them side by side rather than following the
+    queue back to the item and the bodies' shapes."""
     q = wp.tid()
     while q < work.passing.n[0]:
-        j = work.passing.slot[q]
-        i = work.crossing.slot[j]
-        slot = work.slot[i]
-        sa = bodies.shape[slot / pairs.max_per_body]
-        sb = bodies.shape[pairs.other[slot]]
+        slot = work.passing.slot[q]
         if work.place[q] < hist.e_count[slot]:
-            k = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * geom.edge_count[sb] + work.cross_edge[j]
-            write_entry(hist, hist.e_start[slot] + work.place[q], slot, k)
+            write_entry(hist, hist.e_start[slot] + work.place[q], slot, work.feature[q])
         q += workers
 
 
