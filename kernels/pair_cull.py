@@ -5,6 +5,7 @@ plane with that margin (separating axis), and queues the rest for the candidate 
 (contact_candidates), so that its threads all carry a pair that may touch (full warps on a GPU)."""
 import warp as wp
 
+from .accumulate import add_count
 from .contact import Bodies, History, PairList, SlotList, pair_frames
 from .geometry import F0, ShapeGeometry
 from .narrow_phase import separated
@@ -34,7 +35,7 @@ def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
         return
     if separated(geom, sb, sa, fr.R_ba, fr.t_ba, gap):
         return
-    touching.slot[wp.atomic_add(touching.n, 0, 1)] = slot
+    touching.slot[add_count(touching.n, 0, 1)] = slot  # the warp's kept pairs: one atomic
 
 
 @wp.kernel
