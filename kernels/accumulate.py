@@ -9,8 +9,11 @@ a launch's threads one after another, it is a plain add in thread order, as wp.a
 there: CPU results are unchanged and reproducible.
 
 ``add_count`` does the same for integer counts that reserve places in a queue or range: the
-warp's threads with the same index add once, and each gets its place in lane order. The vertex
-screen's queue uses it (contact_candidates.screen_vertex_entries).
+warp's threads with the same index add once, and each gets its place in lane order. The queues
+of the vertex screen, of the edge-pair count and planes passes, and of the cull's kept pairs use it
+(contact_candidates, pair_cull). It groups the threads that are active at the call: where a warp's
+lanes arrive apart (after divergent loops), it adds per lane and places the lanes among other
+warps' (see contact_candidates.count_edge_pairs).
 
 The snippets share their grouping code (match, shuffle loop, leader) but not their types or
 results; it is kept written out in each, as it ran on the H100, rather than generated from one

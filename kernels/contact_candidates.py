@@ -113,8 +113,9 @@ class EdgeWork:
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     crossing: SlotList  # per crossing pair: its item (`slot` holds item indices; n zeroed before the count)
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
-    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: crossing indices)
+    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: their pair slots)
     place: wp.array(dtype=wp.int32)  # per passing pair: its entry within the pair's edge range
+    feature: wp.array(dtype=wp.int32)  # per passing pair: its feature index k (contact.History)
 
 
 @wp.func
@@ -269,29 +270,25 @@ def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
     return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
 
 
-@wp.func
-def queue_crossing(work: EdgeWork, k: int, i: int, eb: int, errors: wp.array(dtype=wp.int32)):
-    """Crossing pair (item i, edge eb of B) into place k of work.crossing; flagged past its end."""
-    if k < work.cross_edge.shape[0]:
-        work.crossing.slot[k] = i
-        work.cross_edge[k] = eb
-    else:
-        wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
-
-
 @wp.kernel(cuda_max_registers=64)
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
                      errors: wp.array(dtype=wp.int32), workers: int):
     """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
-    the crossing pairs (item, edge of B) go to work.crossing (emptied before the launch:
-    CollisionPipeline.contact), for planes_edge_pairs: those of the candidate bits with one add
-    per item, the edges past EDGE_BITS (tested for reach here, one by one) with one add each. Thread 0 also
+    the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
+    emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
     empties this step's edge family and screened vertex entries, which later passes fill.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
     against 3.45 for this kernel with the planes loop (benchmarks/results/h100_planes_pass_vs_1b9031f.json).
-    Capped at 64 registers (ptxas sm_90: 20/24 B of spills): with the planes loop, on the H100,
+    An item's crossings are counted first, then queued with one add_count per item: edges past
+    EDGE_BITS (shapes of more than 64 edges) are tested twice. Queueing them as found, with the
+    add_count right after the bit loop, gave the same lists but on the H100 (1e6 pour) the count
+    took 2.19 ms against 1.55, the planes pass 1.61 against 1.19 and the write pass 0.91 against
+    0.57 (benchmarks/results/h100_session12.json). Not profiled; the likely cause is that the
+    warp's lanes reached that add_count apart, so it added per lane (more atomics on one counter)
+    and queued the warp's crossings among other warps' (scattered reads in the later passes).
+    Capped at 64 registers (ptxas sm_90: 84/120 B of spills): with the planes loop, on the H100,
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
@@ -300,16 +297,29 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         hist.used[2] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
+        neb = geom.edge_count[it.p.sb]
         bits = crossing_bits(geom, it, work.near_b[it.slot])
-        k = add_count(work.crossing.n, 0, bit_count(bits))  # every thread: the warp adds once
+        n = bit_count(bits)
+        for eb in range(EDGE_BITS, neb):
+            if far_crossing(geom, it, eb):
+                n += 1
+        k = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
+        end = wp.min(k + n, work.cross_edge.shape[0])
+        if k + n > end:
+            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
         w = bit_walk(bits)
         while w.rest != wp.uint64(0):
-            queue_crossing(work, k, i, w.index, errors)
+            if k < end:
+                work.crossing.slot[k] = i
+                work.cross_edge[k] = w.index
             k += 1
             w = bit_walk_next(w)
-        for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):  # shapes of more than 64 edges
+        for eb in range(EDGE_BITS, neb):
             if far_crossing(geom, it, eb):
-                queue_crossing(work, wp.atomic_add(work.crossing.n, 0, 1), i, eb, errors)
+                if k < end:
+                    work.crossing.slot[k] = i
+                    work.cross_edge[k] = eb
+                k += 1
         i += workers
 
 
@@ -329,26 +339,24 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
         place = add_count(work.tally, it.slot, one)  # every thread: the warp adds once per pair
         q = add_count(work.passing.n, 0, one)
         if allowed:
-            work.passing.slot[q] = j
+            work.passing.slot[q] = it.slot
             work.place[q] = place
+            work.feature[q] = (geom.vert_count[it.p.sa] + geom.vert_count[it.p.sb]
+                               + work.edge[i] * geom.edge_count[it.p.sb] + eb)
         j += workers
 
 
 @wp.kernel
-def write_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
-                     workers: int):
+def write_edge_pairs(work: EdgeWork, hist: History, workers: int):
     """Edge pairs that passed both tests: each into its place in its pair's range (up to the
-    range's end, which the reserve pass cut on overflow)."""
+    range's end, which the reserve pass cut on overflow). The planes pass queued the pair slot,
+    place and feature of each, so this pass reads them side by side rather than following the
+    queue back to the item and the bodies' shapes (H100, 1e6 pour: 0.57 -> 0.41 ms)."""
     q = wp.tid()
     while q < work.passing.n[0]:
-        j = work.passing.slot[q]
-        i = work.crossing.slot[j]
-        slot = work.slot[i]
-        sa = bodies.shape[slot / pairs.max_per_body]
-        sb = bodies.shape[pairs.other[slot]]
+        slot = work.passing.slot[q]
         if work.place[q] < hist.e_count[slot]:
-            k = geom.vert_count[sa] + geom.vert_count[sb] + work.edge[i] * geom.edge_count[sb] + work.cross_edge[j]
-            write_entry(hist, hist.e_start[slot] + work.place[q], slot, k)
+            write_entry(hist, hist.e_start[slot] + work.place[q], slot, work.feature[q])
         q += workers
 
 
