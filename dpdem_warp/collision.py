@@ -122,6 +122,7 @@ class CollisionPipeline:
         self.motion.q_pairs = wp.zeros_like(state.q)
         self.motion.large_bound = self.large_bound
         self.motion.half_skin = 0.5 * self.skin
+        self.motion.skin_used = wp.zeros(1, dtype=wp.int32, device=dev)
         self.motion.x_list = wp.zeros_like(state.x)
         self.motion.q_list = wp.zeros_like(state.q)
         self.motion.bound = wp.array(bounds, dtype=wp.float64, device=dev)
@@ -182,6 +183,7 @@ class CollisionPipeline:
         self.list_due.fill_(1)  # the slots changed: the sub-contact list is made again
         wp.copy(self.motion.x_pairs, state.x)
         wp.copy(self.motion.q_pairs, state.q)
+        self.motion.skin_used.zero_()
         self.steps_since.zero_()
 
     def relist(self) -> None:

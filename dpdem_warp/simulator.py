@@ -10,6 +10,7 @@ import warp as wp
 
 from .collision import CollisionPipeline
 from .kernels import contact as kc
+from .kernels.block_control import report_block
 from .kernels.integration import advance_step, integrate_bodies
 from .launching import launch_loop, loop_workers
 from .timestep import choose_time_step, contact_time_step
@@ -74,6 +75,7 @@ class Simulator:
         self._graph = None
         self._graph_rebuild = None
         self._rebuild_pending = False
+        self._block_report = wp.zeros(2, dtype=wp.int32, device=self.device)  # rebuild flag, step counter
         self.collision.rebuild(state, self.bodies)
         self.check()
 
@@ -81,11 +83,23 @@ class Simulator:
     def time(self) -> float:
         return self.steps_done * self.dt
 
-    def _launch_step(self, conditional_rebuild: bool = True) -> None:
+    def _launch_step(self) -> None:
+        """One step, launched directly: a rebuild runs within it when the device flags one."""
+        self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True)
+        self._launch_forces_and_motion()
+
+    def _launch_captured_step(self) -> None:
+        """One step of a captured block, run while no body has moved past the pair list's trigger
+        since the rebuild (a conditional node on Motion.skin_used): once one has, it and the rest
+        of the block are skipped, and _run_block rebuilds and launches them directly
+        (kernels/block_control.py)."""
+        self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
+        wp.capture_if(self.collision.motion.skin_used, on_false=self._launch_forces_and_motion)
+
+    def _launch_forces_and_motion(self) -> None:
         s = self.state
         s.f.zero_()
         s.t.zero_()
-        self.collision.update_pairs(s, self.bodies, conditional_rebuild)
         self.collision.contact(self.bodies, self.law)
         for p in self.phases:
             p.apply(self)
@@ -114,20 +128,37 @@ class Simulator:
                     self._graph_rebuild = None
                 with wp.ScopedCapture(device=self.device) as cap:
                     for _ in range(self.block_steps):
-                        self._launch_step(conditional_rebuild=False)
+                        self._launch_captured_step()
+                    wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
+                              device=self.device)
                 self._graph = cap.graph
             if self._rebuild_pending:
-                if self._graph_rebuild is not None:
-                    wp.capture_launch(self._graph_rebuild)
-                else:
-                    self.collision.rebuild(self.state, self.bodies)
-                self.collision.n_rebuilds += 1
+                self._rebuild_now()
             wp.capture_launch(self._graph)
-            self._rebuild_pending = bool(self.collision.cond.numpy()[0])
+            rebuild, counter = (int(v) for v in self._block_report.numpy())
+            self._rebuild_pending = bool(rebuild)
+            ran = counter - self.steps_done
+            if not 0 <= ran <= self.block_steps:
+                raise SimulationError(f"the device ran {ran} steps of a {self.block_steps}-step block: its step "
+                                      f"counter ({counter}) and steps_done ({self.steps_done}) disagree")
+            if ran < self.block_steps:  # stopped at the skin trigger: rebuild, then the rest directly
+                self.collision.parity = (self.collision.parity + ran) % 2  # the history side of step `ran`
+                self._rebuild_now()
+                self._rebuild_pending = False
+                for _ in range(self.block_steps - ran):
+                    self._launch_step()
         else:
             for _ in range(self.block_steps):
                 self._launch_step()
         self.steps_done += self.block_steps
+
+    def _rebuild_now(self) -> None:
+        """The pair-list rebuild between captured blocks (its own graph where it captures)."""
+        if self._graph_rebuild is not None:
+            wp.capture_launch(self._graph_rebuild)
+        else:
+            self.collision.rebuild(self.state, self.bodies)
+        self.collision.n_rebuilds += 1
 
     def run(self, n_steps: int, callback: Callable | None = None, every: int | None = None) -> None:
         """Advance n_steps (rounded up to whole blocks when a graph is used), checking for errors

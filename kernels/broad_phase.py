@@ -54,6 +54,7 @@ class Motion:
     q_pairs: wp.array(dtype=wp.quatd)
     large_bound: wp.array(dtype=wp.float64)  # bounding radius of large bodies, 0 for the others [m]
     half_skin: wp.float64  # [m]
+    skin_used: wp.array(dtype=wp.int32)  # [1] 1 once a body moved past half_skin (zeroed at the rebuild)
     x_list: wp.array(dtype=wp.vec3d)  # COM when the sub-contact list was made [m]
     q_list: wp.array(dtype=wp.quatd)
     bound: wp.array(dtype=wp.float64)  # bounding radius of every body about its COM [m]
@@ -81,6 +82,7 @@ def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: M
         d = d + rb * rotation_angle(q[i], m.q_pairs[i])
     if d > m.half_skin:
         rebuild[0] = 1
+        m.skin_used[0] = 1
     if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > m.half_margin:
         list_due[0] = 1
 

@@ -18,6 +18,7 @@ from scipy.spatial.transform import Rotation
 
 from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.materials import Material
 from dpdem_warp.simulator import SimulationError, Simulator
 
 sys.path.insert(0, os.path.dirname(__file__))
@@ -180,6 +181,44 @@ def test_rebuild_sooner_when_a_body_moved_half_the_skin():
     sim.step()
     assert pair_set(sim) == set()
     sim.check()
+
+
+def closing_cubes(device, use_graph: bool, speed: float = 5.0, steps: int = 200):
+    """Two 0.1 m cubes (r = 5 mm) in free space closing at 2 × 5 m/s, 10.2 cm of air apart and
+    2 mm beyond the pair list's reach (bounding spheres + a 1 cm skin): the skin trigger fires
+    after 16 steps, they touch after about 137 and bounce; one block of `steps` steps (the
+    interval too), captured or launched step by step."""
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(Material("soft ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.5))  # dt 62 µs
+    cube = shapes.box((0.1, 0.1, 0.1), 0.005)
+    b.add_body(cube, m, position=(-0.0975, 0.0, 0.0), velocity=(speed, 0.0, 0.0))
+    b.add_body(cube, m, position=(0.0975, 0.0, 0.0), velocity=(-speed, 0.0, 0.0))
+    model, state = b.finalize(device)
+    sim = Simulator(model, state, reference_speed=2.0 * speed, skin=0.01, rebuild_interval=steps,
+                    block_steps=steps, use_graph=use_graph)
+    assert pair_set(sim) == set()
+    sim.run(steps)
+    return sim
+
+
+def test_captured_block_rebuilds_at_the_skin_trigger(device):
+    """A captured block (CPU graphs here, CUDA graphs on a GPU) stops at the step where a body
+    passes the skin trigger; the host rebuilds and launches the rest of the block directly, as
+    direct launches rebuild within the step. Before that, the rebuild waited for the block's
+    end: these cubes passed into each other unseen (3.8 cm of overlap, speed unchanged). Now
+    both schedules bounce them (restitution 0.5) and end in the same state: on the CPU bit for
+    bit, on CUDA to 1e-12 m (the order of the atomics differs)."""
+    direct, captured = (closing_cubes(device, g) for g in (False, True))
+    assert captured.steps_done == direct.steps_done == 200
+    v = direct.state.v.numpy()
+    assert v[0, 0] < -2.0 and v[1, 0] > 2.0  # they bounced
+    for k in ("x", "q", "v", "w"):
+        a, b = getattr(direct.state, k).numpy(), getattr(captured.state, k).numpy()
+        if device == "cpu":
+            assert np.array_equal(a, b), k
+        else:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    assert captured.collision.n_rebuilds == 1
 
 
 # ----------------------------------------------------------------------------- history

@@ -1,0 +1,22 @@
+"""A captured block of steps and the pair-list rebuild (dpdem_warp.simulator).
+
+The rebuild cannot sit in a CUDA graph's conditional node (HashGrid.build), so it runs between
+blocks. Once a body has moved past the pair list's trigger (broad_phase.Motion.skin_used, zeroed
+by the rebuild), the list no longer bounds which pairs may touch: each step of a block sits in a
+conditional node that runs it only while that flag is down, so the block stops there, and the
+host rebuilds and launches the block's remaining steps directly (their rebuild decided within
+each step). A captured run thus rebuilds at the same step as a direct one. Before, the rebuild
+waited for the block's end, and bodies closing fast could pass into each other unseen
+(tests/test_broad_phase.py)."""
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def report_block(rebuild: wp.array(dtype=wp.int32), step: wp.array(dtype=wp.int32),
+                 report: wp.array(dtype=wp.int32)):
+    """Single thread, last in a block: the rebuild flag and the step counter (the steps that
+    ran), for one read back."""
+    report[0] = rebuild[0]
+    report[1] = step[0]
