@@ -163,8 +163,8 @@ def test_list_margin_is_checked():
 def test_captured_blocks_list_as_direct_steps(device):
     """The listing sits in a conditional node of the captured block (CPU graphs here, CUDA graphs
     on a GPU): from one landed state, three captured blocks of 20 steps end where 60 directly
-    launched steps end. The two schedules may make a list a step apart (a rebuild waits for the
-    block's end), which changes nothing but the order of sums: positions agree to 1e-12 m
+    launched steps end. The two schedules may make a list a step apart (an interval rebuild waits
+    for the block's end), which changes nothing but the order of sums: positions agree to 1e-12 m
     (round-off of ~1e-16 relative on ~1 m, grown over 60 steps of a contact network)."""
     land = falling_pour(device, list_margin=3e-3)
     land.run(int(0.25 / land.dt))
