@@ -3,6 +3,7 @@ captured in CUDA graphs on a GPU, with overflow and NaN checks once per block.""
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Callable
 
 import numpy as np
@@ -126,12 +127,15 @@ class Simulator:
                     self._graph_rebuild = cap.graph
                 except RuntimeError:  # not capturable on this driver: launch the rebuild directly
                     self._graph_rebuild = None
-                with wp.ScopedCapture(device=self.device) as cap:
-                    for _ in range(self.block_steps):
-                        self._launch_captured_step()
-                    wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
-                              device=self.device)
-                self._graph = cap.graph
+                parity = self.collision.parity
+                try:
+                    self._graph = self._capture_block(gated=True)
+                except RuntimeError as err:  # no conditional node inside another on this driver
+                    self.collision.parity = parity
+                    warnings.warn(f"captured blocks run without the per-step rebuild gate ({err}): after the "
+                                  "skin trigger the pair-list rebuild waits for the block's end (see "
+                                  "kernels/block_control.py); lower block_steps to shorten the wait")
+                    self._graph = self._capture_block(gated=False)
             if self._rebuild_pending:
                 self._rebuild_now()
             wp.capture_launch(self._graph)
@@ -151,6 +155,20 @@ class Simulator:
             for _ in range(self.block_steps):
                 self._launch_step()
         self.steps_done += self.block_steps
+
+    def _capture_block(self, gated: bool):
+        """A block of steps as a graph: each step gated on the skin trigger (_launch_captured_step)
+        or not (the rebuild then waits for the block's end); the block's report last."""
+        with wp.ScopedCapture(device=self.device) as cap:
+            for _ in range(self.block_steps):
+                if gated:
+                    self._launch_captured_step()
+                else:
+                    self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
+                    self._launch_forces_and_motion()
+            wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
+                      device=self.device)
+        return cap.graph
 
     def _rebuild_now(self) -> None:
         """The pair-list rebuild between captured blocks (its own graph where it captures)."""

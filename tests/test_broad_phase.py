@@ -221,6 +221,26 @@ def test_captured_block_rebuilds_at_the_skin_trigger(device):
     assert captured.collision.n_rebuilds == 1
 
 
+def test_captured_block_without_the_gate_warns(monkeypatch):
+    """Where a driver cannot nest conditional nodes, the capture of the gated block fails: the
+    Simulator warns and captures the block ungated (the rebuild then waits for the block's end,
+    as before), with the history buffers' side as it was (the failed capture had flipped it)."""
+    calls = {"n": 0}
+    gated = Simulator._launch_captured_step
+
+    def fail_second(self):
+        calls["n"] += 1
+        if calls["n"] == 2:  # after one captured step, which flipped the side
+            raise RuntimeError("nested conditional nodes unsupported (test)")
+        gated(self)
+    monkeypatch.setattr(Simulator, "_launch_captured_step", fail_second)
+    with pytest.warns(UserWarning, match="rebuild gate"):
+        late = closing_cubes("cpu", True)
+    assert late.steps_done == 200 and late.collision.parity == 0
+    v = late.state.v.numpy()
+    assert v[0, 0] == 5.0 and v[1, 0] == -5.0  # unseen: the pair came with the rebuild at the block's end
+
+
 # ----------------------------------------------------------------------------- history
 
 
