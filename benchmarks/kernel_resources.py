@@ -23,7 +23,7 @@ from pathlib import Path
 
 import warp as wp
 
-MODULES = ["contact", "contact_candidates", "pair_cull", "broad_phase", "bond", "integration"]
+MODULES = ["contact", "contact_candidates", "pair_cull", "broad_phase", "bond", "integration", "block_control"]
 REGISTERS_PER_SM = 65536
 
 
