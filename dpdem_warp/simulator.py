@@ -89,13 +89,16 @@ class Simulator:
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True)
         self._launch_forces_and_motion()
 
-    def _launch_captured_step(self) -> None:
-        """One step of a captured block, run while no body has moved past the pair list's trigger
-        since the rebuild (a conditional node on Motion.skin_used): once one has, it and the rest
-        of the block are skipped, and _run_block rebuilds and launches them directly
-        (kernels/block_control.py)."""
+    def _launch_captured_step(self, gated: bool) -> None:
+        """One step of a captured block. Gated, it runs while no body has moved past the pair
+        list's trigger since the rebuild (a conditional node on Motion.skin_used): once one has,
+        it and the rest of the block are skipped, and _run_block rebuilds and launches them
+        directly (kernels/block_control.py). Ungated, the rebuild waits for the block's end."""
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
-        wp.capture_if(self.collision.motion.skin_used, on_false=self._launch_forces_and_motion)
+        if gated:
+            wp.capture_if(self.collision.motion.skin_used, on_false=self._launch_forces_and_motion)
+        else:
+            self._launch_forces_and_motion()
 
     def _launch_forces_and_motion(self) -> None:
         s = self.state
@@ -157,15 +160,10 @@ class Simulator:
         self.steps_done += self.block_steps
 
     def _capture_block(self, gated: bool):
-        """A block of steps as a graph: each step gated on the skin trigger (_launch_captured_step)
-        or not (the rebuild then waits for the block's end); the block's report last."""
+        """A block of steps as a graph (_launch_captured_step), the block's report last."""
         with wp.ScopedCapture(device=self.device) as cap:
             for _ in range(self.block_steps):
-                if gated:
-                    self._launch_captured_step()
-                else:
-                    self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
-                    self._launch_forces_and_motion()
+                self._launch_captured_step(gated)
             wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
                       device=self.device)
         return cap.graph

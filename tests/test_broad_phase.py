@@ -228,11 +228,11 @@ def test_captured_block_without_the_gate_warns(monkeypatch):
     calls = {"n": 0}
     gated = Simulator._launch_captured_step
 
-    def fail_second(self):
+    def fail_second(self, gate):
         calls["n"] += 1
-        if calls["n"] == 2:  # after one captured step, which flipped the side
+        if gate and calls["n"] == 2:  # after one gated step, which flipped the side
             raise RuntimeError("nested conditional nodes unsupported (test)")
-        gated(self)
+        gated(self, gate)
     monkeypatch.setattr(Simulator, "_launch_captured_step", fail_second)
     with pytest.warns(UserWarning, match="rebuild gate"):
         late = closing_cubes("cpu", True)
