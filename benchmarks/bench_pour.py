@@ -83,19 +83,29 @@ def timed(fn, repeats: int, device: str) -> float:
     return float(np.median(out))
 
 
-def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> dict:
+def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **options) -> dict:
+    """options: Simulator keywords (rebuild_interval, list_margin, list_margin_max, list_steps)."""
     t0 = time.perf_counter()
     model, state = build(n, device)
-    sim = Simulator(model, state, reference_speed=REFERENCE_SPEED, block_steps=block)
+    sim = Simulator(model, state, reference_speed=REFERENCE_SPEED, block_steps=block,
+                    **{k: v for k, v in options.items() if v is not None})
     setup = time.perf_counter() - t0
     sim.run(warmup)  # re-forms tangential history, relaxes the seams; compiles kernels, captures the graph
     c = sim.collision
     res = dict(bodies=model.n_bodies, setup_s=setup, dt=sim.dt, block_steps=sim.block_steps, grid_dims=c.grid_dims,
-               max_pairs_per_body=c.M)
+               max_pairs_per_body=c.M, rebuild_interval=c.interval, skin=sim.skin, list_margin=c.list_margin,
+               list_margin_max=getattr(c, "list_margin_max", None), list_horizon_s=getattr(c, "list_horizon", None))
     lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
+    rebuilds0 = c.n_rebuilds
     res["step_graph_s"] = timed(sim._run_block, repeats, device) / sim.block_steps
+    if sim.use_graph:  # rebuilds between blocks, counted on the host (interval or skin trigger)
+        res["rebuilds_per_step"] = (c.n_rebuilds - rebuilds0) / (repeats * sim.block_steps)
     if hasattr(c, "lists_made"):  # sub-contact lists made per step while timing (rebuilds and motion)
         res["lists_per_step"] = (int(c.lists_made.numpy()[0]) - lists0) / (repeats * sim.block_steps)
+    if hasattr(c.motion, "margin"):  # the bodies' list margins at the last listing [m] (absent before 2026-12-13)
+        margin = c.motion.margin.numpy()
+        res["list_margin_median"], res["list_margin_max_used"] = float(np.median(margin)), float(margin.max())
+        res["bodies_above_list_margin"] = int((margin > c.list_margin).sum())
     use_graph = sim.use_graph
     sim.use_graph = False
     res["step_direct_s"] = timed(sim._run_block, max(1, repeats // 2), device) / sim.block_steps
@@ -130,7 +140,6 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int) -> di
     res["body_steps_per_s"] = model.n_bodies / res["step_graph_s"]
     res["steps_per_s"] = 1.0 / res["step_graph_s"]
     res["graph_speedup_vs_direct"] = res["step_direct_s"] / res["step_graph_s"]
-    res["rebuilds_per_step"] = 1.0 / c.interval
     for k, a in pose.items():
         wp.copy(getattr(state, k), a)
     res.update(contact_stats(sim))
@@ -148,12 +157,19 @@ def main() -> None:
     ap.add_argument("--block", type=int, default=50, help="steps per captured graph")
     ap.add_argument("--warmup", type=int, default=300, help="steps before timing (the pile is settled already)")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--rebuild-interval", type=int, default=None, help="steps between pair-list rebuilds at most")
+    ap.add_argument("--list-margin", type=float, default=None, help="least list margin of a body [m]")
+    ap.add_argument("--list-margin-max", type=float, default=None, help="most list margin of a body [m]")
+    ap.add_argument("--list-steps", type=int, default=None, help="steps a body's list margin lasts at its speed")
+    # (each None: the Simulator's default)
     ap.add_argument("--out", default="bench_pour.json")
     args = ap.parse_args()
     wp.init()
     dev = wp.get_device(args.device)
     info = dict(device=args.device, device_name=dev.name, warp=wp.__version__, host=platform.node(),
                 block=args.block, warmup=args.warmup, repeats=args.repeats, precision="float64",
+                options=dict(rebuild_interval=args.rebuild_interval, list_margin=args.list_margin,
+                             list_margin_max=args.list_margin_max, list_steps=args.list_steps),
                 date=time.strftime("%Y-%m-%d %H:%M:%S"))
     tile = load_tile()
     info["tile"] = dict(path=str(TILE_PATH.relative_to(TILE_PATH.parents[2])), bodies=len(tile["kind"]),
@@ -161,7 +177,7 @@ def main() -> None:
                         ke_ratio=float(tile["ke_final"] / tile["ke_peak"]))
     rows = []
     for n in args.sizes:
-        r = bench_size(int(n), args.device, args.block, args.warmup, args.repeats)
+        r = bench_size(int(n), args.device, args.block, args.warmup, args.repeats, **info["options"])
         rows.append(r)
         with open(args.out, "w") as f:  # rewritten after every size: a crash keeps what was measured
             json.dump(dict(info=info, results=rows), f, indent=1)

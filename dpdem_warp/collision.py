@@ -27,15 +27,21 @@ class CollisionPipeline:
     the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items, crossings).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     list_margin [m]: the sub-contact list (the pairs kept by the cull, their vertex sub-contacts
-    and candidate edges) is made with every exclusion test widened by it and kept until a point
-    of some body may have moved half of it (COM displacement + bounding radius × rotation angle),
-    the pair list is rebuilt or a bond hands its pair over; each step then only tests edge pairs
-    (exactly) and evaluates forces. Default: a tenth of the smallest dilation radius.
+    and candidate edges) is made with every exclusion test of a pair widened by the mean of its
+    two bodies' list margins, and kept until a point of some body may have moved half its own
+    margin (COM displacement + bounding radius × rotation angle), the pair list is rebuilt or a
+    bond hands its pair over; each step then only tests edge pairs (exactly) and evaluates forces.
+    Each body's margin is set as the list is made: twice the way its points go in list_horizon
+    [s] at their speed then, within [list_margin, list_margin_max], so a moving body does not end
+    the list for all (kernels/broad_phase.set_list_margins). Defaults: list_margin a tenth of the
+    smallest dilation radius, list_margin_max the larger of list_margin and a quarter of the
+    skin, list_horizon 0 (every body list_margin; the Simulator sets it from its step).
     """
 
-    def __init__(self, model, state, skin: float, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
+    def __init__(self, model, state, skin: float, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32,
-                 large_factor: float = 4.0, list_margin: float | None = None):
+                 large_factor: float = 4.0, list_margin: float | None = None, list_margin_max: float | None = None,
+                 list_horizon: float = 0.0):
         self.model = model
         dev = model.device
         n = model.n_bodies
@@ -44,6 +50,14 @@ class CollisionPipeline:
         self.list_margin = float(list_margin if list_margin is not None else 0.1 * radii.min())
         if not (self.list_margin >= 0.0 and np.isfinite(self.list_margin)):
             raise ValueError(f"list_margin = {list_margin!r}: must be a finite length >= 0 [m]")
+        self.list_margin_max = float(list_margin_max if list_margin_max is not None
+                                     else max(self.list_margin, 0.25 * self.skin))
+        if not (self.list_margin_max >= self.list_margin and np.isfinite(self.list_margin_max)):
+            raise ValueError(f"list_margin_max = {list_margin_max!r}: must be a finite length >= list_margin "
+                             f"({self.list_margin:.3g} m)")
+        self.list_horizon = float(list_horizon)
+        if not (self.list_horizon >= 0.0 and np.isfinite(self.list_horizon)):
+            raise ValueError(f"list_horizon = {list_horizon!r}: must be a finite time >= 0 [s]")
         self.interval = int(rebuild_interval)
         self.M = int(max_pairs_per_body)
         bounds = model.bounds
@@ -126,7 +140,7 @@ class CollisionPipeline:
         self.motion.x_list = wp.zeros_like(state.x)
         self.motion.q_list = wp.zeros_like(state.q)
         self.motion.bound = wp.array(bounds, dtype=wp.float64, device=dev)
-        self.motion.half_margin = 0.5 * self.list_margin
+        self.motion.margin = wp.full(n, self.list_margin, dtype=wp.float64, device=dev)
         self.list_due = wp.ones(1, dtype=wp.int32, device=dev)  # make the sub-contact list this step
         self.lists_made = wp.zeros(1, dtype=wp.int32, device=dev)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -210,16 +224,21 @@ class CollisionPipeline:
         launch_loop(kernel, capacity, args, self.model.device, self.workers)
 
     def list_contacts(self, bodies) -> None:
-        """Make the sub-contact list (launches only): the cull and the candidate listing, with the
-        margin, into this step's side of the double buffer; the reference poses of the motion check."""
+        """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
+        the cull and the candidate listing with them, into this step's side of the double buffer;
+        the reference poses of the motion check."""
         geom = self.model.geometry
         h_out = self.hist[1 - self.parity]
         h_out.used.zero_()
         self.touching.n.zero_()
         self.edge_work.n.zero_()
+        margins = self.motion.margin
+        wp.launch(bp.set_list_margins, self.model.n_bodies, [bodies.v, bodies.w, self.motion, self.list_margin,
+                                                             self.list_margin_max, self.list_horizon],
+                  device=self.model.device)
         pairs = self.model.n_bodies * self.M
-        self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, self.list_margin, h_out, self.touching])
-        self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, self.list_margin, h_out,
+        self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, margins, h_out, self.touching])
+        self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, margins, h_out,
                                                self.edge_work, self.errors])
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)

@@ -189,6 +189,7 @@ def build_scene(cfg: SceneConfig, device: str = "cpu"):
     kwargs = dict(dt=sim["dt"], dt_factor=sim["dt_factor"], reference_speed=sim["reference_speed"],
                   calibration_speed=sim["calibration_speed"], skin=con["skin"],
                   rebuild_interval=con["rebuild_interval"], list_margin=con["list_margin"],
+                  list_margin_max=con["list_margin_max"], list_steps=con["list_steps"],
                   max_pairs_per_body=con["max_pairs_per_body"],
                   vertex_candidates_per_body=con["vertex_candidates_per_body"],
                   edge_candidates_per_body=con["edge_candidates_per_body"])

@@ -43,9 +43,15 @@ SCHEMA: dict[str, dict[str, Key]] = {
     },
     "contact": {
         "skin": Key((int, float), None, "m", ">= 0", "pair-list margin (default 0.2 × largest element radius)", nonneg),
-        "rebuild_interval": Key(int, 20, "steps", ">= 1", "steps between pair-list rebuilds", lambda v: v >= 1),
-        "list_margin": Key((int, float), None, "m", ">= 0", "sub-contact list margin: the list is kept until a "
-                           "point moved half of it (default 0.1 × smallest dilation radius)", nonneg),
+        "rebuild_interval": Key(int, 100, "steps", ">= 1", "steps between pair-list rebuilds at most (sooner when "
+                                "a body moved half the skin)", lambda v: v >= 1),
+        "list_margin": Key((int, float), None, "m", ">= 0", "least sub-contact list margin of a body: the list is "
+                           "kept until a point moved half its body's margin (default 0.1 × smallest dilation "
+                           "radius)", nonneg),
+        "list_margin_max": Key((int, float), None, "m", ">= list_margin", "most list margin of a body (default "
+                               "the larger of list_margin and skin/4)", nonneg),
+        "list_steps": Key(int, 100, "steps", ">= 0", "a body's list margin lasts this many steps at its speed "
+                          "when the list is made, within [list_margin, list_margin_max]", lambda v: v >= 0),
         "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
         "vertex_candidates_per_body": Key(int, 32, "", ">= 1", "vertex sub-contact list entries per body (they "
                                           "hold the tangential history)", lambda v: v >= 1),

@@ -28,17 +28,21 @@ class Simulator:
     speed the scene expects [m/s] (sets the contact stiffness used for the stable step);
     calibration_speed: speed at which the requested restitution is exact [m/s] (default the
     reference speed); skin [m] (default 0.2 × the largest small-body bounding radius);
-    list_margin [m]: margin of the sub-contact list (collision.CollisionPipeline).
+    rebuild_interval: steps between pair-list rebuilds at most (a body past half the skin
+    rebuilds it sooner, captured blocks included, so the interval only caps the list's age);
+    list_margin, list_margin_max [m]: the least and the most list margin of a body; list_steps:
+    steps a body's list margin is sized to last at its speed when the list is made (0: every
+    body list_margin; collision.CollisionPipeline).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
     """
 
     def __init__(self, model, state, dt: float | None = None, dt_factor: float = 0.1,
                  reference_speed: float | None = None, calibration_speed: float | None = None,
-                 skin: float | None = None, rebuild_interval: int = 20, max_pairs_per_body: int = 48,
+                 skin: float | None = None, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
-                 list_margin: float | None = None, phases: list | None = None, use_graph: bool | None = None,
-                 block_steps: int = 50):
+                 list_margin: float | None = None, list_margin_max: float | None = None, list_steps: int = 100,
+                 phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
         self.model, self.state = model, state
         self.device = model.device
         self.phases = list(phases or [])
@@ -55,9 +59,12 @@ class Simulator:
         self.dt = choose_time_step(self.dt_stable, dt, dt_factor)
         small = model.bounds[model.bounds <= 4.0 * np.median(model.bounds)]
         self.skin = float(skin if skin is not None else 0.2 * small.max())
+        if not (isinstance(list_steps, (int, np.integer)) and list_steps >= 0):
+            raise ValueError(f"list_steps = {list_steps!r}: must be an integer >= 0 (steps)")
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
                                            vertex_candidates_per_body, edge_candidates_per_body,
-                                           list_margin=list_margin)
+                                           list_margin=list_margin, list_margin_max=list_margin_max,
+                                           list_horizon=list_steps * self.dt)
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
@@ -203,7 +210,7 @@ class Simulator:
         for side, h in enumerate(c.hist):
             for name in ("v_start", "v_count", "e_start", "e_count", "stiff", "slot", "feature", "slip", "hint", "used"):
                 out[f"contact/history{side}/{name}"] = getattr(h, name)
-        for name in ("x_pairs", "q_pairs", "x_list", "q_list"):
+        for name in ("x_pairs", "q_pairs", "x_list", "q_list", "margin"):
             out[f"contact/motion/{name}"] = getattr(c.motion, name)
         # the sub-contact list in force (made at an earlier step, kept until the motion check flags)
         out["contact/list_due"] = c.list_due

@@ -8,7 +8,7 @@ with an oriented box in their own frame. Body i's pairs sit in slots i*M .. i*M+
 import warp as wp
 
 from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, History, PairList, SlotList
-from .geometry import F0, ShapeGeometry
+from .geometry import F0, HALF, ShapeGeometry
 
 wp.set_module_options({"enable_backward": False})
 
@@ -48,7 +48,7 @@ def rebuild_due(steps_since: wp.array(dtype=wp.int32), interval: int, cond: wp.a
 class Motion:
     """Reference poses of the two lists and what each may absorb: the pair list (rebuilt when a
     body's COM moved half the skin; large bodies add bound × rotation angle) and the sub-contact
-    list (made again when any point of a body may have moved half the list margin)."""
+    list (made again when any point of a body may have moved half its list margin)."""
 
     x_pairs: wp.array(dtype=wp.vec3d)  # COM at the pair-list rebuild [m]
     q_pairs: wp.array(dtype=wp.quatd)
@@ -58,7 +58,7 @@ class Motion:
     x_list: wp.array(dtype=wp.vec3d)  # COM when the sub-contact list was made [m]
     q_list: wp.array(dtype=wp.quatd)
     bound: wp.array(dtype=wp.float64)  # bounding radius of every body about its COM [m]
-    half_margin: wp.float64  # [m]
+    margin: wp.array(dtype=wp.float64)  # list margin of every body, set when the list is made [m]
 
 
 @wp.func
@@ -73,7 +73,7 @@ def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: M
                   rebuild: wp.array(dtype=wp.int32), list_due: wp.array(dtype=wp.int32)):
     """Thread per body: ask for a pair-list rebuild if it moved more than half the skin since the
     last one (small bodies by bounding sphere, rotation-free; large ones add bound × angle), and
-    for a new sub-contact list if a point of it may have moved more than half the list margin
+    for a new sub-contact list if a point of it may have moved more than half its list margin
     (COM displacement + bound × angle bounds every point's)."""
     i = wp.tid()
     d = wp.length(x[i] - m.x_pairs[i])
@@ -83,8 +83,27 @@ def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: M
     if d > m.half_skin:
         rebuild[0] = 1
         m.skin_used[0] = 1
-    if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > m.half_margin:
+    if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > HALF * m.margin[i]:
         list_due[0] = 1
+
+
+@wp.kernel
+def set_list_margins(v: wp.array(dtype=wp.vec3d), w: wp.array(dtype=wp.vec3d), m: Motion, base: wp.float64,
+                     cap: wp.float64, horizon: wp.float64):
+    """Thread per body, as the sub-contact list is made: its list margin [m], twice the way its
+    points go in `horizon` [s] at its speed now (|v| + bound × |ω| bounds every point's), within
+    [base, cap]. It asks for a new list at half of it (moved_too_far), so at a steady speed the
+    list lasts the horizon; a pair's tests are widened by the mean of its two margins (each body's
+    points move less than half its own, so no distance between them shrinks by more)."""
+    i = wp.tid()
+    reach = wp.float64(2.0) * (wp.length(v[i]) + m.bound[i] * wp.length(w[i])) * horizon
+    m.margin[i] = wp.min(wp.max(reach, base), cap)
+
+
+@wp.func
+def pair_margin(margin: wp.array(dtype=wp.float64), a: int, b: int) -> wp.float64:
+    """Margin of the listing tests of pair (a, b) [m]: the mean of the two bodies' list margins."""
+    return HALF * (margin[a] + margin[b])
 
 
 @wp.func
@@ -157,11 +176,14 @@ def build_pairs(
 def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carried: History):
     """Thread per new slot: point the pair at its sub-contact list under the old pair list, if any,
     so that tangential history survives rebuilds (the pool entries themselves stay where they are;
-    `carried` holds only the per-slot arrays)."""
+    `carried` holds only the per-slot arrays). Every field of every slot is written, so what a
+    rebuild leaves is a function of the checkpointed state (a restart continues bit for bit)."""
     s = wp.tid()
     M = new_pairs.max_per_body
     i = s / M
+    carried.v_start[s] = 0
     carried.v_count[s] = 0
+    carried.e_start[s] = 0
     carried.e_count[s] = 0
     carried.stiff[s] = F0
     if s - i * M >= new_pairs.count[i]:

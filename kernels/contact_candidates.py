@@ -17,13 +17,14 @@ stiffness sum zeroed) and write_edge_pairs (thread per passing pair). A pair's e
 family stay contiguous, in no particular order (contact.previous_entry searches them).
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
-distance tests widened by the list margin; keep_vertex_list then copies the vertex family to the
+distance tests widened by the pair's list margin; keep_vertex_list then copies the vertex family to the
 other side of the history buffer. Every step runs the four edge-pair passes on the kept items
 (the edge-pair tests are not distance tests, so they are not widened) and screen_vertex_entries,
 which passes on the listed vertex sub-contacts within the gap of every face plane."""
 import warp as wp
 
 from .accumulate import add_count
+from .broad_phase import pair_margin
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
                       pair_pose, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment
@@ -127,15 +128,16 @@ def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, re
 
 
 @wp.func
-def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margin: wp.float64, hist: History,
-              work: EdgeWork, errors: wp.array(dtype=wp.int32)):
+def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
+              hist: History, work: EdgeWork, errors: wp.array(dtype=wp.int32)):
     """One pair: its vertex candidates into the pool, its candidate edges of A into the edge-pair
-    work list (items), those of B into work.near_b; every test is a distance test widened by
-    margin [m], so the lists hold while no point of either body moved margin/2."""
+    work list (items), those of B into work.near_b; every test is a distance test widened by the
+    pair's margin (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while
+    no point of either body moved half its own margin."""
     p = pair_pose(bodies, pairs, slot)
     sa = p.sa
     sb = p.sb
-    gap = geom.radius[sa] + geom.radius[sb] + margin
+    gap = geom.radius[sa] + geom.radius[sb] + pair_margin(margins, p.a, p.b)
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
     out_a = outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
@@ -361,15 +363,16 @@ def write_edge_pairs(work: EdgeWork, hist: History, workers: int):
 
 
 @wp.kernel
-def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, margin: wp.float64,
-                      hist: History, work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
+def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList,
+                      margins: wp.array(dtype=wp.float64), hist: History, work: EdgeWork,
+                      errors: wp.array(dtype=wp.int32), workers: int):
     """Pairs kept by the cull (workers: as contact.vertex_contact_forces): vertex candidates into
     this step's list (hist.used zeroed before), candidate edges into the edge-pair work list
     (work.n zeroed before); entries or items that do not fit are dropped and flagged
     (ERR_POOL_OVERFLOW)."""
     i = wp.tid()
     while i < touching.n[0]:
-        list_pair(geom, bodies, pairs, touching.slot[i], margin, hist, work, errors)
+        list_pair(geom, bodies, pairs, touching.slot[i], margins, hist, work, errors)
         i += workers
 
 

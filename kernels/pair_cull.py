@@ -1,11 +1,13 @@
 """Cull of the potential-pair list (SPEC §3), run when the sub-contact list is made: a thread per
 listed pair (pairs held by an intact bond are not listed: broad_phase.list_slots, ContactHandover)
-drops pairs whose bounding spheres are more than the list margin apart and pairs split by a face
-plane with that margin (separating axis), and queues the rest for the candidate list
+drops pairs whose bounding spheres are more than the pair's list margin apart (the mean of its
+bodies' margins, broad_phase.pair_margin) and pairs split by a face plane with that margin
+(separating axis), and queues the rest for the candidate list
 (contact_candidates), so that its threads all carry a pair that may touch (full warps on a GPU)."""
 import warp as wp
 
 from .accumulate import add_count
+from .broad_phase import pair_margin
 from .contact import Bodies, History, PairList, SlotList, pair_frames
 from .geometry import F0, ShapeGeometry
 from .narrow_phase import separated
@@ -14,7 +16,7 @@ wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margin: wp.float64,
+def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
               hist_out: History, touching: SlotList):
     hist_out.v_count[slot] = 0
     hist_out.e_count[slot] = 0
@@ -25,6 +27,7 @@ def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
     sb = bodies.shape[b]
     xa = bodies.x[a]
     xb = bodies.x[b]
+    margin = pair_margin(margins, a, b)
     if wp.length(xb - xa) > geom.bound[sa] + geom.bound[sb] + margin:
         return
     qa = bodies.q[a]
@@ -45,17 +48,18 @@ def cull_pairs(
     bodies: Bodies,
     pairs: PairList,
     listed: SlotList,
-    margin: wp.float64,
+    margins: wp.array(dtype=wp.float64),
     hist_out: History,
     touching: SlotList,
     workers: int,
 ):
     """Listed pairs, `workers` threads each taking every workers-th (see
-    contact.vertex_contact_forces). Pairs within `margin` [m] of touching are kept (see
-    collision.CollisionPipeline: the lists made from them hold while no point moved margin/2).
+    contact.vertex_contact_forces). Pairs within their margin of touching are kept (`margins`:
+    per body [m], see collision.CollisionPipeline: the lists made from them hold while no point
+    of a body moved half its margin).
     Also clears each listed slot's sub-contact counts and stiffness (written again for the pairs
     it keeps)."""
     k = wp.tid()
     while k < listed.n[0]:
-        cull_pair(geom, bodies, pairs, listed.slot[k], margin, hist_out, touching)
+        cull_pair(geom, bodies, pairs, listed.slot[k], margins, hist_out, touching)
         k += workers

@@ -33,20 +33,22 @@ def falling_pour(device, **options):
 
 def after_contact_pass(sim, read, margin=None):
     """read(), after one contact pass from the current state and history, with the list the
-    pipeline holds (margin None) or made afresh with that margin; every array is put back after."""
+    pipeline holds (margin None) or made afresh with that margin for every body; every array is
+    put back after."""
     c = sim.collision
     saved = {k: a.numpy().copy() for k, a in sim.checkpoint_arrays().items()}
-    parity, kept_margin = c.parity, c.list_margin
+    kept = c.parity, c.list_margin, c.list_margin_max, c.list_horizon
     sim.state.f.zero_()
     sim.state.t.zero_()
     if margin is not None:
-        c.list_margin = margin
+        c.list_margin = c.list_margin_max = margin
+        c.list_horizon = 0.0
         c.list_due.fill_(1)
     c.contact(sim.bodies, sim.law)
     out = read()
     for k, a in sim.checkpoint_arrays().items():
         a.assign(saved[k])
-    c.parity, c.list_margin = parity, kept_margin
+    c.parity, c.list_margin, c.list_margin_max, c.list_horizon = kept
     return out
 
 
@@ -95,12 +97,16 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
     assert touching > 100 and dropped > 100
 
 
-def test_kept_list_gives_the_forces_of_a_fresh_one(device):
+@pytest.mark.parametrize("margins", ["one", "per_body"])
+def test_kept_list_gives_the_forces_of_a_fresh_one(device, margins):
     """Along a pour (grains falling at up to 2.5 m/s into a pile), at steps that keep a list made
-    steps before (a 3 mm margin, half a grain's dilation radius, lasts ~20 steps here): forces and
-    torques equal those of a list made at that step with no margin, to summation order (the kept
-    list holds every sub-contact that touches, plus some that do not)."""
-    sim = falling_pour(device, list_margin=3e-3, rebuild_interval=200)
+    steps before: forces and torques equal those of a list made at that step with no margin, to
+    summation order (the kept list holds every sub-contact that touches, plus some that do not).
+    Margins: one of 3 mm for all (half a grain's dilation radius; it lasts ~20 steps here), or
+    per body, sized to last 100 steps at the body's speed, within [0.6 mm, skin/4] (the pair's
+    tests then use the mean of its two bodies' margins)."""
+    options = dict(list_margin=3e-3, list_steps=0) if margins == "one" else dict(list_steps=100)
+    sim = falling_pour(device, rebuild_interval=200, **options)
     c = sim.collision
     sim.run(int(0.25 / sim.dt))  # the lower layers have landed, the upper ones are falling onto them
     lists0, steps0 = int(c.lists_made.numpy()[0]), sim.steps_done
@@ -121,22 +127,45 @@ def test_kept_list_gives_the_forces_of_a_fresh_one(device):
         checked += 1
     steps = sim.steps_done - steps0
     lists = int(c.lists_made.numpy()[0]) - lists0
-    print(f"{checked} checks; {lists} lists in {steps} steps (margin {c.list_margin:.1e} m)")
+    m = c.motion.margin.numpy()
+    print(f"{checked} checks; {lists} lists in {steps} steps (margins {m.min():.1e} to {m.max():.1e} m)")
     assert checked >= 6
     assert lists < steps / 3  # the lists are kept (else the comparison tests nothing)
+    if margins == "per_body":  # the grains' margins differ (else it is the other case again)
+        g = m[sim.model.body_kind == 0]
+        print(f"grains at the least margin {(g == c.list_margin).sum()}, at the most {(g == c.list_margin_max).sum()}, of {g.size}")
+        assert (g < 0.5 * c.list_margin_max).sum() > 10 and (g == c.list_margin_max).sum() > 10
+
+
+def test_list_margins_follow_the_speeds_at_the_listing(device):
+    """Each body's list margin, as the list is made: 2 × (|v| + bound × |ω|) × list_steps × dt,
+    within [list_margin, list_margin_max], from the velocities of that step (falling grains span
+    the range from the least margin to the most)."""
+    sim = falling_pour(device, list_steps=100)
+    c = sim.collision
+    sim.run(int(0.15 / sim.dt))
+    v, w = sim.state.v.numpy(), sim.state.w.numpy()
+    c.list_due.fill_(1)
+    got = after_contact_pass(sim, lambda: c.motion.margin.numpy().copy())
+    reach = 2.0 * (np.linalg.norm(v, axis=1) + sim.model.bounds * np.linalg.norm(w, axis=1)) * 100 * sim.dt
+    expected = np.clip(reach, c.list_margin, c.list_margin_max)
+    np.testing.assert_allclose(got, expected, rtol=1e-12, atol=0)
+    assert (got == c.list_margin).any() and (got == c.list_margin_max).any() and \
+        ((got > c.list_margin) & (got < c.list_margin_max)).any()
 
 
 @pytest.mark.parametrize("motion", ["translation", "rotation"])
 def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
-    """A body moved just under half the list margin keeps the list; just over asks for a new one,
+    """A body moved just under half its list margin keeps the list; just over asks for a new one,
     by translating its COM or by turning it about its COM (a point at the bounding radius moves
-    bound × angle)."""
+    bound × angle). The body falls, so its margin is above the least one (per-body margins)."""
     sim = falling_pour(device)
     c = sim.collision
     sim.step()  # the first step makes the list
     c.list_due.zero_()
     body = int(np.flatnonzero(sim.model.body_kind == 0)[0])
-    half = 0.5 * c.list_margin
+    half = 0.5 * c.motion.margin.numpy()[body]
+    assert half > 0.5 * c.list_margin * 1.5
     x0, q0 = sim.state.x.numpy().copy(), sim.state.q.numpy().copy()
     for factor, expected in ((0.99, 0), (1.01, 1)):
         x, q = x0.copy(), q0.copy()
