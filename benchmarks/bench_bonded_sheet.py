@@ -117,7 +117,7 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
     s = build(n, args.device, args.mesh, order, args.placement, args.broken, precision=precision)
     model, state, phase = s["model"], s["state"], s["phase"]
     sim = Simulator(model, state, dt_factor=0.5, phases=[phase], use_graph=args.graph, block_steps=args.block,
-                    max_pairs_per_body=args.max_pairs)
+                    max_pairs_per_body=args.max_pairs, **({} if args.concurrent else {"concurrent": False}))
     dev = sim.device
     n_el, n_pts = model.n_bodies, phase.n_points
     # warm-up (compile, first graph capture)
@@ -196,6 +196,7 @@ def main(argv=None):
     p.add_argument("--max-pairs", type=int, default=16, help="Simulator max_pairs_per_body (default 16; a sheet at "
                    "rest needs 4, the contact kernel runs one thread per slot)")
     p.add_argument("--no-graph", dest="graph", action="store_false")
+    p.add_argument("--serial", dest="concurrent", action="store_false", help="the contact phase on one stream")
     p.add_argument("--no-random", dest="random", action="store_false", help="skip the random-order baseline")
     p.add_argument("--random-max", type=float, default=1e7, help="largest size that also runs the random-order baseline")
     p.add_argument("--no-split", dest="split", action="store_false", help="skip the per-phase split")
@@ -211,7 +212,8 @@ def main(argv=None):
                            host=platform.node(), python=sys.version.split()[0]),
                settings=dict(mesh=args.mesh, placement=args.placement, steps=args.steps, block=args.block,
                              max_pairs_per_body=args.max_pairs,
-                             graph=args.graph, pre_broken_fraction=args.broken, cell=1.0, thickness=0.5,
+                             graph=args.graph, concurrent=args.concurrent, pre_broken_fraction=args.broken, cell=1.0,
+                             thickness=0.5,
                              radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
                results=results)
     for n in args.sizes:

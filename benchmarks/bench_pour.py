@@ -161,6 +161,8 @@ def main() -> None:
     ap.add_argument("--list-margin", type=float, default=None, help="least list margin of a body [m]")
     ap.add_argument("--list-margin-max", type=float, default=None, help="most list margin of a body [m]")
     ap.add_argument("--list-steps", type=int, default=None, help="steps a body's list margin lasts at its speed")
+    ap.add_argument("--serial", dest="concurrent", action="store_const", const=False, default=None,
+                    help="the contact phase on one stream")
     # (each None: the Simulator's default)
     ap.add_argument("--out", default="bench_pour.json")
     args = ap.parse_args()
@@ -169,7 +171,8 @@ def main() -> None:
     info = dict(device=args.device, device_name=dev.name, warp=wp.__version__, host=platform.node(),
                 block=args.block, warmup=args.warmup, repeats=args.repeats, precision="float64",
                 options=dict(rebuild_interval=args.rebuild_interval, list_margin=args.list_margin,
-                             list_margin_max=args.list_margin_max, list_steps=args.list_steps),
+                             list_margin_max=args.list_margin_max, list_steps=args.list_steps,
+                             concurrent=args.concurrent),
                 date=time.strftime("%Y-%m-%d %H:%M:%S"))
     tile = load_tile()
     info["tile"] = dict(path=str(TILE_PATH.relative_to(TILE_PATH.parents[2])), bodies=len(tile["kind"]),

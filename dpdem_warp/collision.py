@@ -4,6 +4,8 @@ read happen per step, so the step can be captured in a CUDA graph (the listing s
 conditional node); overflow and errors are flags checked by the Simulator."""
 from __future__ import annotations
 
+import contextlib
+
 import numpy as np
 import warp as wp
 
@@ -36,12 +38,14 @@ class CollisionPipeline:
     the list for all (kernels/broad_phase.set_list_margins). Defaults: list_margin a tenth of the
     smallest dilation radius, list_margin_max the larger of list_margin and a quarter of the
     skin, list_horizon 0 (every body list_margin; the Simulator sets it from its step).
+    concurrent: on a GPU, run the vertex family's kernels on a second stream beside the edge
+    family's (contact()).
     """
 
     def __init__(self, model, state, skin: float, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32,
                  large_factor: float = 4.0, list_margin: float | None = None, list_margin_max: float | None = None,
-                 list_horizon: float = 0.0):
+                 list_horizon: float = 0.0, concurrent: bool = True):
         self.model = model
         dev = model.device
         n = model.n_bodies
@@ -159,6 +163,8 @@ class CollisionPipeline:
         self.handover.listed = self.listed
         self.handover.list_due = self.list_due
         self.n_rebuilds = 0
+        # the vertex family's stream beside the edge family's (CUDA; in a captured graph, a branch)
+        self.vertex_stream = wp.Stream(dev) if wp.get_device(dev).is_cuda and concurrent else None
 
     def _empty_adjacency(self, n):
         a = bp.BondAdjacency()
@@ -219,6 +225,18 @@ class CollisionPipeline:
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
+    @staticmethod
+    @contextlib.contextmanager
+    def _beside(main, side):
+        """Launches in the block go to `side` once it has caught up with `main` (all that main
+        holds so far comes first); without a side stream they stay on the current one."""
+        if side is None:
+            yield
+            return
+        side.wait_stream(main)
+        with wp.ScopedStream(side, sync_enter=False):
+            yield
+
     def _launch(self, kernel, capacity, args):
         """A looping kernel (launching.launch_loop) over at most capacity items."""
         launch_loop(kernel, capacity, args, self.model.device, self.workers)
@@ -252,7 +270,10 @@ class CollisionPipeline:
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed edge pairs,
-        screens the listed vertex sub-contacts and evaluates those that pass."""
+        screens the listed vertex sub-contacts and evaluates those that pass. On a GPU with
+        `vertex_stream`, the vertex family runs beside the edge family (screen beside the
+        edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
+        stiffness sums, beside the write pass and the edge forces), joined before the step goes on."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
@@ -260,15 +281,22 @@ class CollisionPipeline:
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
+        side = self.vertex_stream
+        main = wp.get_stream(self.model.device) if side is not None else None
         work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
         work.passing.n.zero_()
+        with self._beside(main, side):
+            h_out.used[2:3].zero_()  # the screen's queue
+            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
         launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
+        with self._beside(main, side):
+            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(write_edge_pairs, work.place.shape[0], [work, h_out])
-        launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
-        launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+        if side is not None:
+            main.wait_stream(side)
         if self.diagnostics_on:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()

@@ -32,7 +32,8 @@ class Simulator:
     rebuilds it sooner, captured blocks included, so the interval only caps the list's age);
     list_margin, list_margin_max [m]: the least and the most list margin of a body; list_steps:
     steps a body's list margin is sized to last at its speed when the list is made (0: every
-    body list_margin; collision.CollisionPipeline).
+    body list_margin; collision.CollisionPipeline). concurrent: on a GPU, the contact phase's
+    vertex and edge families run on two streams (CollisionPipeline.contact).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
     """
@@ -42,7 +43,8 @@ class Simulator:
                  skin: float | None = None, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
                  list_margin: float | None = None, list_margin_max: float | None = None, list_steps: int = 100,
-                 phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50):
+                 phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50,
+                 concurrent: bool = True):
         self.model, self.state = model, state
         self.device = model.device
         self.phases = list(phases or [])
@@ -64,7 +66,7 @@ class Simulator:
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
                                            vertex_candidates_per_body, edge_candidates_per_body,
                                            list_margin=list_margin, list_margin_max=list_margin_max,
-                                           list_horizon=list_steps * self.dt)
+                                           list_horizon=list_steps * self.dt, concurrent=concurrent)
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)

@@ -294,9 +294,8 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
-    if i == 0:  # their adds are in later launches (reserve_edge_pairs, screen_vertex_entries)
+    if i == 0:  # its adds are in a later launch (reserve_edge_pairs)
         hist.used[1] = 0
-        hist.used[2] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         neb = geom.edge_count[it.p.sb]
@@ -407,7 +406,7 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     dense pile's list, half of a bonded sheet's), so its GPU warps carry few threads that exit at
     once. The queue places come from add_count: one atomic per warp, not per kept entry, and the
     queue keeps each warp's entries in list order, which the force kernel then reads (H100, 1e6
-    pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms)."""
+    pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2] is zeroed before."""
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
