@@ -187,6 +187,10 @@ def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
 def test_list_margin_is_checked():
     with pytest.raises(ValueError, match="list_margin"):
         falling_pour("cpu", list_margin=-1e-3)
+    with pytest.raises(ValueError, match=r"list_margin_max = 0.0005: must be a finite length >= list_margin \(0.001 m\)"):
+        falling_pour("cpu", list_margin=1e-3, list_margin_max=5e-4)
+    with pytest.raises(ValueError, match="list_steps = -1: must be an integer >= 0"):
+        falling_pour("cpu", list_steps=-1)
 
 
 def test_captured_blocks_list_as_direct_steps(device):
