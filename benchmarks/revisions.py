@@ -67,8 +67,9 @@ def run(revs: list[str], rounds: int, out: Path, script: list[str], timeout: flo
                 res = subprocess.run([sys.executable, *args], cwd=Path(__file__).parent, env=env, timeout=timeout,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
                 code, text = res.returncode, res.stdout
-            except subprocess.TimeoutExpired as err:
-                code, text = "timeout", (err.stdout or b"").decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
+            except subprocess.TimeoutExpired as err:  # its partial output may come as bytes
+                code = "timeout"
+                text = err.stdout.decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
             failed += code != 0
             print(f"--- {rev} round {k}: exit {code}")
             print("\n".join(text.strip().splitlines()[-8:]))

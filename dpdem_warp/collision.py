@@ -251,8 +251,8 @@ class CollisionPipeline:
         self.touching.n.zero_()
         self.edge_work.n.zero_()
         margins = self.motion.margin
-        wp.launch(bp.set_list_margins, self.model.n_bodies, [bodies.v, bodies.w, self.motion, self.list_margin,
-                                                             self.list_margin_max, self.list_horizon],
+        wp.launch(bp.set_list_margins, self.model.n_bodies, [bodies.v, bodies.w, self.motion.bound, self.list_margin,
+                                                             self.list_margin_max, self.list_horizon, margins],
                   device=self.model.device)
         pairs = self.model.n_bodies * self.M
         self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, margins, h_out, self.touching])

@@ -88,16 +88,16 @@ def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: M
 
 
 @wp.kernel
-def set_list_margins(v: wp.array(dtype=wp.vec3d), w: wp.array(dtype=wp.vec3d), m: Motion, base: wp.float64,
-                     cap: wp.float64, horizon: wp.float64):
-    """Thread per body, as the sub-contact list is made: its list margin [m], twice the way its
-    points go in `horizon` [s] at its speed now (|v| + bound × |ω| bounds every point's), within
-    [base, cap]. It asks for a new list at half of it (moved_too_far), so at a steady speed the
+def set_list_margins(v: wp.array(dtype=wp.vec3d), w: wp.array(dtype=wp.vec3d), bound: wp.array(dtype=wp.float64),
+                     base: wp.float64, cap: wp.float64, horizon: wp.float64, margin: wp.array(dtype=wp.float64)):
+    """Thread per body, as the sub-contact list is made: its list margin [m] (Motion.margin),
+    twice the way its points go in `horizon` [s] at its speed now (|v| + bound × |ω| bounds every
+    point's), within [base, cap]. It asks for a new list at half of it (moved_too_far), so at a steady speed the
     list lasts the horizon; a pair's tests are widened by the mean of its two margins (each body's
     points move less than half its own, so no distance between them shrinks by more)."""
     i = wp.tid()
-    reach = wp.float64(2.0) * (wp.length(v[i]) + m.bound[i] * wp.length(w[i])) * horizon
-    m.margin[i] = wp.min(wp.max(reach, base), cap)
+    reach = wp.float64(2.0) * (wp.length(v[i]) + bound[i] * wp.length(w[i])) * horizon
+    margin[i] = wp.min(wp.max(reach, base), cap)
 
 
 @wp.func

@@ -278,7 +278,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
     the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
     emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
-    empties this step's edge family and screened vertex entries, which later passes fill.
+    empties this step's edge family, which the reserve pass fills.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
