@@ -16,7 +16,7 @@ from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex
                                          list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
                                          screen_vertex_entries, write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
-from .launching import launch_loop, loop_workers
+from .launching import launch_loop, loop_workers, resident_threads
 
 
 class CollisionPipeline:
@@ -238,8 +238,11 @@ class CollisionPipeline:
             yield
 
     def _launch(self, kernel, capacity, args):
-        """A looping kernel (launching.launch_loop) over at most capacity items."""
-        launch_loop(kernel, capacity, args, self.model.device, self.workers)
+        """A looping kernel (launching.launch_loop) over at most capacity items, with no more
+        threads than the device holds at once (launching.resident_threads)."""
+        resident = resident_threads(kernel, self.model.device)
+        workers = self.workers if resident is None else min(self.workers, resident)
+        launch_loop(kernel, capacity, args, self.model.device, workers)
 
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,

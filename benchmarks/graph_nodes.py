@@ -1,0 +1,122 @@
+"""What one node of a captured CUDA graph costs on the critical path (benchmark, CUDA only).
+
+A step of the pour is a chain of small nodes: kernels, memsets and conditional nodes (the
+captured-block gate, the listing's two). At 1e4 bodies most of them do almost no work, so the
+step's time is close to the number of nodes times what each costs. This measures that cost for
+chains of one kind of node, each node depending on the one before (one stream):
+
+- `kernel_1`:   a one-thread kernel that adds 1 to a counter;
+- `memset`:     zeroing a 4-byte array (`array.zero_()`);
+- `if_false`:   a conditional node (wp.capture_if) whose flag is 0, its body one kernel_1;
+- `if_true`:    the same with the flag at 1 (the body runs);
+- `<force kernel>_full`: the vertex or edge force kernel (kernels/contact.py) over an empty list
+  of a small pour, launched with eight 256-thread blocks per SM (launching.loop_workers' default);
+- `<force kernel>_wave`: the same launched with the threads the device holds at once
+  (launching.resident_threads): the blocks past those find their list done and only add waves.
+
+Prints a table (µs per node, median over repeats of a graph of `--nodes` nodes) and writes JSON
+with the device, Warp version and settings. The baseline is a graph of the same number of
+kernel_1 nodes, measured in the same run.
+
+    python benchmarks/graph_nodes.py --out graph_nodes.json
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from bench_pour import build
+from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
+from dpdem_warp.launching import loop_workers, resident_threads
+from dpdem_warp.simulator import Simulator
+from pile_tile import REFERENCE_SPEED
+
+wp.set_module_options({"enable_backward": False})
+
+
+@wp.kernel
+def bump(counter: wp.array(dtype=wp.int32)):
+    counter[0] = counter[0] + 1
+
+
+def time_graph(fn, reps: int, device) -> float:
+    """Median seconds of one launch of the graph captured from fn()."""
+    with wp.ScopedCapture(device=device) as cap:
+        fn()
+    wp.capture_launch(cap.graph)
+    wp.synchronize_device(device)
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        wp.capture_launch(cap.graph)
+        wp.synchronize_device(device)
+        ts.append(time.perf_counter() - t0)
+    return float(np.median(ts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--nodes", type=int, default=100, help="nodes in each chain")
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--out", default="graph_nodes.json")
+    args = ap.parse_args()
+    wp.init()
+    dev = wp.get_device(args.device)
+    if not dev.is_cuda:
+        raise SystemExit("graph_nodes.py measures CUDA graphs: give a CUDA --device")
+    counter = wp.zeros(1, dtype=wp.int32, device=dev)
+    flag0 = wp.zeros(1, dtype=wp.int32, device=dev)
+    flag1 = wp.ones(1, dtype=wp.int32, device=dev)
+    word = wp.zeros(1, dtype=wp.int32, device=dev)
+    nodes = args.nodes
+
+    def kernel_1():
+        wp.launch(bump, 1, [counter], device=dev)
+
+    chains = {
+        "kernel_1": kernel_1,
+        "memset": lambda: word.zero_(),
+        "if_false": lambda: wp.capture_if(flag0, on_true=kernel_1),
+        "if_true": lambda: wp.capture_if(flag1, on_true=kernel_1),
+    }
+    model, state = build(1000, dev)
+    sim = Simulator(model, state, reference_speed=REFERENCE_SPEED)
+    sim.run(sim.block_steps)  # compiles the kernels
+    c = sim.collision
+    h_in, h_out = c.hist
+    h_out.used.zero_()  # an empty list: every thread of the force kernels finds nothing to do
+    resources = {}
+    for k in (vertex_contact_forces, edge_contact_forces):
+        full = loop_workers(dev)
+        wave = resident_threads(k, dev)
+        resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full, wave_threads=wave)
+        args = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
+        for tag, w in (("full", full), ("wave", wave)):
+            chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, args=args: wp.launch(k, w, [*args, w], device=dev))
+    wp.load_module(device=dev)
+    rows = {}
+    for name, node in chains.items():
+        t = time_graph(lambda node=node: [node() for _ in range(nodes)], args.repeats, dev)
+        rows[name] = t / nodes
+    info = dict(device=dev.name, alias=dev.alias, sm_count=dev.sm_count, warp=wp.__version__, host=platform.node(),
+                nodes=nodes, repeats=args.repeats, bodies=model.n_bodies, date=time.strftime("%Y-%m-%d %H:%M:%S"), kernels=resources)
+    with open(args.out + ".tmp", "w") as f:
+        json.dump(dict(info=info, us_per_node={k: 1e6 * v for k, v in rows.items()}), f, indent=1)
+    Path(args.out + ".tmp").replace(args.out)
+    print(f"graph nodes on {dev.name}, Warp {wp.__version__}: chains of {nodes}, medians of {args.repeats}")
+    base = rows["kernel_1"]
+    for name, t in rows.items():
+        print(f"{name:>18} {1e6 * t:8.2f} us/node  {t / base:6.2f} x kernel_1")
+    for key, r in resources.items():
+        print(f"{key:>18} {r}")
+
+
+if __name__ == "__main__":
+    main()
