@@ -14,7 +14,7 @@ from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, c
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list,
                                          list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
-                                         screen_vertex_entries, write_edge_pairs)
+                                         screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, loop_workers, resident_threads
 
@@ -276,7 +276,8 @@ class CollisionPipeline:
         screens the listed vertex sub-contacts and evaluates those that pass. On a GPU with
         `vertex_stream`, the vertex family runs beside the edge family (screen beside the
         edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
-        stiffness sums, beside the write pass and the edge forces), joined before the step goes on."""
+        stiffness sums, beside the edge forces), joined before the step goes on. The edge force
+        kernel writes each passing edge pair into its place in the pool as it evaluates it."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
@@ -286,6 +287,7 @@ class CollisionPipeline:
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
+        passed = [work.passing, work.place, work.feature]  # the edge pairs that pass, for the edge forces
         work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
         work.passing.n.zero_()
         with self._beside(main, side):
@@ -295,9 +297,8 @@ class CollisionPipeline:
         launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
         with self._beside(main, side):
-            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
-        launch(write_edge_pairs, work.place.shape[0], [work, h_out])
-        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out, *passed])
+        launch(edge_contact_forces, work.place.shape[0], [geom, bodies, law, self.pairs, h_in, h_out, *passed])
         if side is not None:
             main.wait_stream(side)
         if self.diagnostics_on:
