@@ -13,7 +13,7 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
   body used up half the list margin);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
   forces of a step that keeps its sub-contact list, making that list (`phase_list_s`),
-  integration, bookkeeping (force zeroing and the rebuild check); on CUDA also both per kernel
+  integration, bookkeeping (force zeroing and the motion check); on CUDA also both per kernel
   (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
@@ -32,7 +32,6 @@ import numpy as np
 import warp as wp
 
 from dpdem_warp.builder import ModelBuilder
-from dpdem_warp.kernels.broad_phase import rebuild_due
 from dpdem_warp.simulator import Simulator
 from cuda_timing import kernel_times
 from pile_tile import (REFERENCE_SPEED, TILE_PATH, WALL, add_container, contact_stats, extents, input_pose, load_tile,
@@ -130,11 +129,11 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
             sim.integrate()
     res["phase_integrate_s"] = timed(integrate, repeats, device) / reps
 
-    def bookkeeping():
+    def bookkeeping():  # the motion check may raise the rebuild flag: the next direct step rebuilds
         for _ in range(reps):
             state.f.zero_()
             state.t.zero_()
-            wp.launch(rebuild_due, 1, [c.steps_since, 10**9, c.cond], device=device)
+            c.update_pairs(state, sim.bodies, conditional_rebuild=False)
     res["phase_bookkeeping_s"] = timed(bookkeeping, repeats, device) / reps
     sim.check()
     res["body_steps_per_s"] = model.n_bodies / res["step_graph_s"]

@@ -128,10 +128,11 @@ class CollisionPipeline:
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        for name in ("crossing", "passing"):
+        self.queue_counts = wp.zeros(2, dtype=wp.int32, device=dev)  # both queues' counts: one memset per step
+        for k, name in enumerate(("crossing", "passing")):
             queue = SlotList()
             queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
-            queue.n = wp.zeros(1, dtype=wp.int32, device=dev)
+            queue.n = self.queue_counts[k:k + 1]
             setattr(self.edge_work, name, queue)
         self.workers = loop_workers(dev)  # the per-step pair and sub-contact kernels loop over their lists
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
@@ -205,6 +206,7 @@ class CollisionPipeline:
         wp.copy(self.motion.q_pairs, state.q)
         self.motion.skin_used.zero_()
         self.steps_since.zero_()
+        self.cond.zero_()  # raised by moved_too_far until a rebuild
 
     def relist(self) -> None:
         """Rebuild the compact list of occupied slots from the pair list, bonded pairs left out
@@ -219,9 +221,8 @@ class CollisionPipeline:
         and rebuild right away when conditional_rebuild (else the caller rebuilds on the flag);
         flag a new sub-contact list when a body may have moved half the list margin."""
         dev = self.model.device
-        wp.launch(bp.rebuild_due, 1, [self.steps_since, self.interval, self.cond], device=dev)
-        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.cond, self.list_due],
-                  device=dev)
+        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.steps_since, self.interval,
+                                                           self.cond, self.list_due], device=dev)
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
@@ -288,8 +289,7 @@ class CollisionPipeline:
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
         passed = [work.passing, work.place, work.feature]  # the edge pairs that pass, for the edge forces
-        work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
-        work.passing.n.zero_()
+        self.queue_counts.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
         with self._beside(main, side):
             h_out.used[2:3].zero_()  # the screen's queue
             launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])

@@ -12,7 +12,7 @@ import warp as wp
 from .collision import CollisionPipeline
 from .kernels import contact as kc
 from .kernels.block_control import report_block
-from .kernels.integration import advance_step, integrate_bodies
+from .kernels.integration import advance_step, clear_wrenches, integrate_bodies
 from .launching import launch_loop, loop_workers
 from .timestep import choose_time_step, contact_time_step
 
@@ -111,8 +111,7 @@ class Simulator:
 
     def _launch_forces_and_motion(self) -> None:
         s = self.state
-        s.f.zero_()
-        s.t.zero_()
+        wp.launch(clear_wrenches, self.model.n_bodies, [s.f, s.t], device=self.device)
         self.collision.contact(self.bodies, self.law)
         for p in self.phases:
             p.apply(self)

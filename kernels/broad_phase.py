@@ -35,15 +35,6 @@ class ContactHandover:
     list_due: wp.array(dtype=wp.int32)  # [1]
 
 
-@wp.kernel
-def rebuild_due(steps_since: wp.array(dtype=wp.int32), interval: int, cond: wp.array(dtype=wp.int32)):
-    """Single thread: ask for a rebuild when the interval has elapsed."""
-    steps_since[0] = steps_since[0] + 1
-    cond[0] = 0
-    if steps_since[0] >= interval:
-        cond[0] = 1
-
-
 @wp.struct
 class Motion:
     """Reference poses of the two lists and what each may absorb: the pair list (rebuilt when a
@@ -70,12 +61,20 @@ def rotation_angle(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
 
 @wp.kernel
 def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion,
-                  rebuild: wp.array(dtype=wp.int32), list_due: wp.array(dtype=wp.int32)):
-    """Thread per body: ask for a pair-list rebuild if it moved more than half the skin since the
-    last one (small bodies by bounding sphere, rotation-free; large ones add bound × angle), and
-    for a new sub-contact list if a point of it may have moved more than half its list margin
-    (COM displacement + bound × angle bounds every point's)."""
+                  steps_since: wp.array(dtype=wp.int32), interval: int, rebuild: wp.array(dtype=wp.int32),
+                  list_due: wp.array(dtype=wp.int32)):
+    """Thread per body, first in a step: ask for a pair-list rebuild if it moved more than half
+    the skin since the last one (small bodies by bounding sphere, rotation-free; large ones add
+    bound × angle), and for a new sub-contact list if a point of it may have moved more than half
+    its list margin (COM displacement + bound × angle bounds every point's). Thread 0 also counts
+    the steps since the rebuild and asks for one when they reach the interval. The flags are only
+    raised here: the rebuild lowers `rebuild` (collision.CollisionPipeline.rebuild), the step
+    after the listing lowers list_due."""
     i = wp.tid()
+    if i == 0:
+        steps_since[0] = steps_since[0] + 1
+        if steps_since[0] >= interval:
+            rebuild[0] = 1
     d = wp.length(x[i] - m.x_pairs[i])
     rb = m.large_bound[i]
     if rb > F0:

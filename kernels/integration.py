@@ -92,6 +92,15 @@ def integrate_bodies(
 
 
 @wp.kernel
+def clear_wrenches(f: wp.array(dtype=wp.vec3d), t: wp.array(dtype=wp.vec3d)):
+    """Thread per body, first in a step's force phases: its force [N] and torque [N m] (world)
+    zeroed, for the phases to add to (one launch rather than a memset of each)."""
+    i = wp.tid()
+    f[i] = wp.vec3d(F0, F0, F0)
+    t[i] = wp.vec3d(F0, F0, F0)
+
+
+@wp.kernel
 def advance_step(step: wp.array(dtype=wp.int32)):
     """Single thread: the device-side step counter (names the step in error reports)."""
     step[0] = step[0] + 1
