@@ -9,6 +9,8 @@ chains of one kind of node, each node depending on the one before (one stream):
 - `memset`:     zeroing a 4-byte array (`array.zero_()`);
 - `if_false`:   a conditional node (wp.capture_if) whose flag is 0, its body one kernel_1;
 - `if_true`:    the same with the flag at 1 (the body runs);
+- `if_else`:    a conditional node with both branches (flag 0: the else branch, one kernel_1);
+- `if_in_if`:   a conditional node (flag 0, its else branch running) holding an if_false;
 - `<force kernel>_full`: the vertex or edge force kernel (kernels/contact.py) over an empty list
   of a small pour, launched with eight 256-thread blocks per SM (launching.loop_workers' default);
 - `<force kernel>_wave`: the same launched with the threads the device holds at once
@@ -85,19 +87,23 @@ def main() -> None:
         "memset": lambda: word.zero_(),
         "if_false": lambda: wp.capture_if(flag0, on_true=kernel_1),
         "if_true": lambda: wp.capture_if(flag1, on_true=kernel_1),
+        "if_else": lambda: wp.capture_if(flag0, on_true=kernel_1, on_false=kernel_1),
+        "if_in_if": lambda: wp.capture_if(flag0, on_false=lambda: wp.capture_if(flag0, on_true=kernel_1)),
     }
     model, state = build(1000, dev)
     sim = Simulator(model, state, reference_speed=REFERENCE_SPEED)
     sim.run(sim.block_steps)  # compiles the kernels
     c = sim.collision
     h_in, h_out = c.hist
-    h_out.used.zero_()  # an empty list: every thread of the force kernels finds nothing to do
+    h_out.used.zero_()  # empty lists: every thread of the force kernels finds nothing to do
+    c.queue_counts.zero_()
+    work = c.edge_work
     resources = {}
     for k in (vertex_contact_forces, edge_contact_forces):
         full = loop_workers(dev)
         wave = resident_threads(k, dev)
         resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full, wave_threads=wave)
-        args = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
+        args = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out, work.passing, work.place, work.feature]
         for tag, w in (("full", full), ("wave", wave)):
             chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, args=args: wp.launch(k, w, [*args, w], device=dev))
     wp.load_module(device=dev)
