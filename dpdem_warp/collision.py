@@ -278,11 +278,20 @@ class CollisionPipeline:
         `vertex_stream`, the vertex family runs beside the edge family (screen beside the
         edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
         stiffness sums, beside the edge forces), joined before the step goes on. The edge force
-        kernel writes each passing edge pair into its place in the pool as it evaluates it."""
+        kernel writes each passing edge pair into its place in the pool as it evaluates it.
+        One conditional node per step picks the pass with the listing or the one without."""
+        wp.capture_if(self.list_due, on_true=lambda: self._contact_pass(bodies, law, listing=True),
+                      on_false=lambda: self._contact_pass(bodies, law, listing=False))
+        self.parity = 1 - self.parity
+
+    def _contact_pass(self, bodies, law, listing: bool) -> None:
+        """contact()'s launches; with `listing`, the sub-contact list made first and its vertex
+        family kept after (_keep_list)."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
+        if listing:
+            self.list_contacts(bodies)
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
@@ -305,8 +314,8 @@ class CollisionPipeline:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
-        wp.capture_if(self.list_due, on_true=self._keep_list)
-        self.parity = 1 - self.parity
+        if listing:
+            self._keep_list()
 
     @property
     def capacity(self) -> dict:
