@@ -16,6 +16,10 @@ chains of one kind of node, each node depending on the one before (one stream):
 - `<force kernel>_wave`: the same launched with the threads the device holds at once
   (launching.resident_threads): the blocks past those find their list done and only add waves.
 
+Then the same for the parts of a step of the settled 1e4 pile (bench_pour.build): the captured
+block's step, chains of `--nodes` contact passes alone (CollisionPipeline.contact, list kept) and
+of the rest of a step alone (motion check, force zeroing, integration, step counter).
+
 Prints a table (µs per node, median over repeats of a graph of `--nodes` nodes) and writes JSON
 with the device, Warp version and settings. The baseline is a graph of the same number of
 kernel_1 nodes, measured in the same run.
@@ -35,6 +39,7 @@ import warp as wp
 
 from bench_pour import build
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
+from dpdem_warp.kernels.integration import advance_step, clear_wrenches
 from dpdem_warp.launching import loop_workers, resident_threads
 from dpdem_warp.simulator import Simulator
 from pile_tile import REFERENCE_SPEED
@@ -60,6 +65,35 @@ def time_graph(fn, reps: int, device) -> float:
         wp.synchronize_device(device)
         ts.append(time.perf_counter() - t0)
     return float(np.median(ts))
+
+
+def step_parts(dev, steps: int, repeats: int) -> dict:
+    """Seconds per step of the settled 1e4 pile: the captured block, and chains of `steps`
+    contact passes or rest-of-step launches alone (each as one graph)."""
+    model, state = build(10000, dev)
+    sim = Simulator(model, state, reference_speed=REFERENCE_SPEED)
+    sim.run(3 * sim.block_steps)  # settles the seams' history; loads the kernels, captures the block
+    c = sim.collision
+    out = {}
+    wp.synchronize_device(dev)
+    ts = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        sim.run(sim.block_steps)
+        wp.synchronize_device(dev)
+        ts.append(time.perf_counter() - t0)
+    out["captured block"] = float(np.median(ts)) / sim.block_steps
+    even = steps + steps % 2  # the history's two sides end as they began
+    out["contact pass"] = time_graph(lambda: [c.contact(sim.bodies, sim.law) for _ in range(even)], repeats,
+                                     dev) / even
+
+    def rest():
+        c.update_pairs(state, sim.bodies, conditional_rebuild=False)
+        wp.launch(clear_wrenches, model.n_bodies, [state.f, state.t], device=dev)
+        sim.integrate()
+        wp.launch(advance_step, 1, [sim.step_counter], device=dev)
+    out["rest of the step"] = time_graph(lambda: [rest() for _ in range(steps)], repeats, dev) / steps
+    return out
 
 
 def main() -> None:
@@ -96,25 +130,25 @@ def main() -> None:
     c = sim.collision
     h_in, h_out = c.hist
     h_out.used.zero_()  # empty lists: every thread of the force kernels finds nothing to do
-    c.queue_counts.zero_()
-    work = c.edge_work
     resources = {}
     for k in (vertex_contact_forces, edge_contact_forces):
         full = loop_workers(dev)
         wave = resident_threads(k, dev)
         resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full, wave_threads=wave)
-        args = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out, work.passing, work.place, work.feature]
+        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
         for tag, w in (("full", full), ("wave", wave)):
-            chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, args=args: wp.launch(k, w, [*args, w], device=dev))
+            chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, inputs=inputs: wp.launch(k, w, [*inputs, w], device=dev))
     wp.load_module(device=dev)
     rows = {}
     for name, node in chains.items():
         t = time_graph(lambda node=node: [node() for _ in range(nodes)], args.repeats, dev)
         rows[name] = t / nodes
+    parts = step_parts(dev, nodes, args.repeats)
     info = dict(device=dev.name, alias=dev.alias, sm_count=dev.sm_count, warp=wp.__version__, host=platform.node(),
                 nodes=nodes, repeats=args.repeats, bodies=model.n_bodies, date=time.strftime("%Y-%m-%d %H:%M:%S"), kernels=resources)
     with open(args.out + ".tmp", "w") as f:
-        json.dump(dict(info=info, us_per_node={k: 1e6 * v for k, v in rows.items()}), f, indent=1)
+        json.dump(dict(info=info, us_per_node={k: 1e6 * v for k, v in rows.items()},
+                       us_per_step_1e4={k: 1e6 * v for k, v in parts.items()}), f, indent=1)
     Path(args.out + ".tmp").replace(args.out)
     print(f"graph nodes on {dev.name}, Warp {wp.__version__}: chains of {nodes}, medians of {args.repeats}")
     base = rows["kernel_1"]
@@ -122,6 +156,8 @@ def main() -> None:
         print(f"{name:>18} {1e6 * t:8.2f} us/node  {t / base:6.2f} x kernel_1")
     for key, r in resources.items():
         print(f"{key:>18} {r}")
+    for name, t in parts.items():
+        print(f"1e4 pile, {name:>24}: {1e6 * t:8.2f} us per step")
 
 
 if __name__ == "__main__":

@@ -14,9 +14,12 @@ from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, c
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list,
                                          list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
-                                         screen_vertex_entries)
+                                         screen_vertex_entries, write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, loop_workers, resident_threads
+
+
+COUNT_STRIDE = 32  # int32 counters kept a 128-byte cache line apart
 
 
 class CollisionPipeline:
@@ -128,11 +131,13 @@ class CollisionPipeline:
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.queue_counts = wp.zeros(2, dtype=wp.int32, device=dev)  # both queues' counts: one memset per step
+        # both queues' counts in one array, one memset per step, 128 bytes apart: side by side, the
+        # planes pass's adds to one slowed its reads of the other (H100, 1e6 pour: 1.10 -> 1.33 ms)
+        self.queue_counts = wp.zeros(2 * COUNT_STRIDE, dtype=wp.int32, device=dev)
         for k, name in enumerate(("crossing", "passing")):
             queue = SlotList()
             queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
-            queue.n = self.queue_counts[k:k + 1]
+            queue.n = self.queue_counts[k * COUNT_STRIDE:k * COUNT_STRIDE + 1]
             setattr(self.edge_work, name, queue)
         self.workers = loop_workers(dev)  # the per-step pair and sub-contact kernels loop over their lists
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
@@ -277,8 +282,7 @@ class CollisionPipeline:
         screens the listed vertex sub-contacts and evaluates those that pass. On a GPU with
         `vertex_stream`, the vertex family runs beside the edge family (screen beside the
         edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
-        stiffness sums, beside the edge forces), joined before the step goes on. The edge force
-        kernel writes each passing edge pair into its place in the pool as it evaluates it.
+        stiffness sums, beside the write pass and the edge forces), joined before the step goes on.
         One conditional node per step picks the pass with the listing or the one without."""
         wp.capture_if(self.list_due, on_true=lambda: self._contact_pass(bodies, law, listing=True),
                       on_false=lambda: self._contact_pass(bodies, law, listing=False))
@@ -297,7 +301,6 @@ class CollisionPipeline:
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        passed = [work.passing, work.place, work.feature]  # the edge pairs that pass, for the edge forces
         self.queue_counts.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
         with self._beside(main, side):
             h_out.used[2:3].zero_()  # the screen's queue
@@ -306,8 +309,9 @@ class CollisionPipeline:
         launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
         launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
         with self._beside(main, side):
-            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out, *passed])
-        launch(edge_contact_forces, work.place.shape[0], [geom, bodies, law, self.pairs, h_in, h_out, *passed])
+            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+        launch(write_edge_pairs, work.place.shape[0], [work, h_out])
+        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
         if side is not None:
             main.wait_stream(side)
         if self.diagnostics_on:

@@ -569,30 +569,12 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
     add_scalar(hist_out.stiff, slot, hertz_stiffness(law, mp, g))
 
 
-@wp.func
-def placed_edge_entry(hist: History, passing: SlotList, place: wp.array(dtype=wp.int32),
-                      feature: wp.array(dtype=wp.int32), q: int) -> int:
-    """Pool entry of the q-th edge pair that passed this step's tests (queued by
-    contact_candidates.planes_edge_pairs with its pair slot, place and feature), its slot and
-    feature written there; -1 if its place lies past the pair's range (cut on overflow by the
-    reserve pass, which flagged it)."""
-    slot = passing.slot[q]
-    if place[q] >= hist.e_count[slot]:
-        return -1
-    e = hist.e_start[slot] + place[q]
-    hist.slot[e] = slot
-    hist.feature[e] = feature[q]
-    return e
-
-
 def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
-    entries below v_cap) or edge pairs (the queue of those that passed this step's tests, each
-    written into its place in the pool first: placed_edge_entry), `workers` threads each taking
-    every workers-th entry: a fixed launch whatever the count (capturable; one thread on the CPU,
+    entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
+    entry: a fixed launch whatever the count (capturable; one thread on the CPU,
     launching.loop_workers). Only that family's path is compiled in (ptxas sm_90: vertex 162
-    registers, edge 242); the vertex kernel takes the edge queue's arguments and ignores them.
-    No register cap: with the feature hint, the H100 (1e5-body settled
+    registers, edge 242). No register cap: with the feature hint, the H100 (1e5-body settled
     pile, e49af4e, 154 registers then) ran the vertex kernel in 0.661 ms uncapped against 0.690 at
     128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at 80 and 0.915 at 64; the edge
     kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
@@ -600,30 +582,27 @@ def entry_force_kernel(vertex: bool):
 
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
-                     hist_out: History, passing: SlotList, place: wp.array(dtype=wp.int32),
-                     feature: wp.array(dtype=wp.int32), workers: int):
+                     hist_out: History, workers: int):
         j = wp.tid()
         n = wp.min(hist_out.used[2], hist_out.v_cap)
         if wp.static(not vertex):
-            n = wp.min(passing.n[0], place.shape[0])
+            j = hist_out.v_cap + wp.tid()
+            n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
         while j < n:
-            e = int(0)
+            e = j
             if wp.static(vertex):
                 e = hist_out.screened[j]
+            p = entry_pose(bodies, pairs, hist_out, e)
+            prev = previous_entry(hist_in, hist_out, e)
+            hint = NO_HINT
+            if prev >= 0:
+                hint = hist_in.hint[prev]
+            if wp.static(vertex):
+                g = vertex_feature(geom, p, hist_out.feature[e], law.blend, hint)
             else:
-                e = placed_edge_entry(hist_out, passing, place, feature, j)
-            if e >= 0:
-                p = entry_pose(bodies, pairs, hist_out, e)
-                prev = previous_entry(hist_in, hist_out, e)
-                hint = NO_HINT
-                if prev >= 0:
-                    hint = hist_in.hint[prev]
-                if wp.static(vertex):
-                    g = vertex_feature(geom, p, hist_out.feature[e], law.blend, hint)
-                else:
-                    g = edge_feature(geom, p, hist_out.feature[e], law.blend, hint)
-                hist_out.hint[e] = g.hint
-                add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
+                g = edge_feature(geom, p, hist_out.feature[e], law.blend, hint)
+            hist_out.hint[e] = g.hint
+            add_entry_force(bodies, law, p, g, hist_in, hist_out, e, prev)
             j += workers
 
     return entry_forces
