@@ -14,7 +14,9 @@ chains of one kind of node, each node depending on the one before (one stream):
 - `<force kernel>_full`: the vertex or edge force kernel (kernels/contact.py) over an empty list
   of a small pour, launched with eight 256-thread blocks per SM (launching.loop_workers' default);
 - `<force kernel>_wave`: the same launched with the threads the device holds at once
-  (launching.resident_threads): the blocks past those find their list done and only add waves.
+  (launching.resident_threads): the blocks past those find their list done and only add waves;
+- `<force kernel>_one_entry`: the same over a list of one entry (the first of its family): the
+  latency of one thread's whole evaluation.
 
 Then the same for the parts of a step of the settled 1e4 pile (bench_pour.build): the captured
 block's step, chains of `--nodes` contact passes alone (CollisionPipeline.contact, list kept) and
@@ -143,6 +145,14 @@ def main() -> None:
     for name, node in chains.items():
         t = time_graph(lambda node=node: [node() for _ in range(nodes)], args.repeats, dev)
         rows[name] = t / nodes
+    # one entry in each family's list: the latency of one thread's whole evaluation
+    h_out.used.assign(np.array([h_out.used.numpy()[0], 1, 1], dtype=np.int32))
+    for k in (vertex_contact_forces, edge_contact_forces):
+        w = resident_threads(k, dev)
+        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
+        t = time_graph(lambda k=k, w=w, inputs=inputs: [wp.launch(k, w, [*inputs, w], device=dev) for _ in range(nodes)],
+                       args.repeats, dev)
+        rows[f"{k.key}_one_entry"] = t / nodes
     parts = step_parts(dev, nodes, args.repeats)
     info = dict(device=dev.name, alias=dev.alias, sm_count=dev.sm_count, warp=wp.__version__, host=platform.node(),
                 nodes=nodes, repeats=args.repeats, bodies=model.n_bodies, date=time.strftime("%Y-%m-%d %H:%M:%S"), kernels=resources)
