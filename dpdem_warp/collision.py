@@ -283,19 +283,13 @@ class CollisionPipeline:
         `vertex_stream`, the vertex family runs beside the edge family (screen beside the
         edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
         stiffness sums, beside the write pass and the edge forces), joined before the step goes on.
-        One conditional node per step picks the pass with the listing or the one without."""
-        wp.capture_if(self.list_due, on_true=lambda: self._contact_pass(bodies, law, listing=True),
-                      on_false=lambda: self._contact_pass(bodies, law, listing=False))
-        self.parity = 1 - self.parity
-
-    def _contact_pass(self, bodies, law, listing: bool) -> None:
-        """contact()'s launches; with `listing`, the sub-contact list made first and its vertex
-        family kept after (_keep_list)."""
+        Two conditional nodes rather than one if-else holding the whole pass in each branch: on
+        the H100 an if-else node cost 12.5 µs against 5.0 for an if whose flag is down
+        (benchmarks/graph_nodes.py, docs/model-notes.md)."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        if listing:
-            self.list_contacts(bodies)
+        wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
@@ -318,8 +312,8 @@ class CollisionPipeline:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
-        if listing:
-            self._keep_list()
+        wp.capture_if(self.list_due, on_true=self._keep_list)
+        self.parity = 1 - self.parity
 
     @property
     def capacity(self) -> dict:
