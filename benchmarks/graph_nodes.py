@@ -39,7 +39,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from bench_pour import build
+from bench_pour import build, timed
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
 from dpdem_warp.kernels.integration import advance_step, clear_wrenches
 from dpdem_warp.launching import loop_workers, resident_threads
@@ -59,14 +59,7 @@ def time_graph(fn, reps: int, device) -> float:
     with wp.ScopedCapture(device=device) as cap:
         fn()
     wp.capture_launch(cap.graph)
-    wp.synchronize_device(device)
-    ts = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        wp.capture_launch(cap.graph)
-        wp.synchronize_device(device)
-        ts.append(time.perf_counter() - t0)
-    return float(np.median(ts))
+    return timed(lambda: wp.capture_launch(cap.graph), reps, device)
 
 
 def step_parts(dev, steps: int, repeats: int) -> dict:
@@ -76,15 +69,7 @@ def step_parts(dev, steps: int, repeats: int) -> dict:
     sim = Simulator(model, state, reference_speed=REFERENCE_SPEED)
     sim.run(3 * sim.block_steps)  # settles the seams' history; loads the kernels, captures the block
     c = sim.collision
-    out = {}
-    wp.synchronize_device(dev)
-    ts = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        sim.run(sim.block_steps)
-        wp.synchronize_device(dev)
-        ts.append(time.perf_counter() - t0)
-    out["captured block"] = float(np.median(ts)) / sim.block_steps
+    out = {"captured block": timed(lambda: sim.run(sim.block_steps), repeats, dev) / sim.block_steps}
     even = steps + steps % 2  # the history's two sides end as they began
     out["contact pass"] = time_graph(lambda: [c.contact(sim.bodies, sim.law) for _ in range(even)], repeats,
                                      dev) / even
