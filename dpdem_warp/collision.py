@@ -19,9 +19,6 @@ from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, loop_workers, resident_threads
 
 
-COUNT_STRIDE = 32  # int32 counters kept a 128-byte cache line apart
-
-
 class CollisionPipeline:
     """Broad phase + narrow phase + contact forces of one Model.
 
@@ -131,15 +128,12 @@ class CollisionPipeline:
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        # both queues' counts in one array, one memset per step, 128 bytes apart: side by side, the
-        # planes pass's adds to one slowed its reads of the other (H100, 1e6 pour: 1.10 -> 1.33 ms)
-        self.queue_counts = wp.zeros(2 * COUNT_STRIDE, dtype=wp.int32, device=dev)
-        for k, name in enumerate(("crossing", "passing")):
+        for name in ("crossing", "passing"):
             queue = SlotList()
             queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
-            queue.n = self.queue_counts[k * COUNT_STRIDE:k * COUNT_STRIDE + 1]
+            queue.n = wp.zeros(1, dtype=wp.int32, device=dev)
             setattr(self.edge_work, name, queue)
-        self.workers = loop_workers(dev)  # the per-step pair and sub-contact kernels loop over their lists
+        self.workers = loop_workers(dev)  # threads of the looping kernels where resident_threads has none (CPU)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
         self.motion.x_pairs = wp.zeros_like(state.x)
@@ -246,9 +240,8 @@ class CollisionPipeline:
     def _launch(self, kernel, capacity, args):
         """A looping kernel (launching.launch_loop) over at most capacity items, with no more
         threads than the device holds at once (launching.resident_threads)."""
-        resident = resident_threads(kernel, self.model.device)
-        workers = self.workers if resident is None else min(self.workers, resident)
-        launch_loop(kernel, capacity, args, self.model.device, workers)
+        launch_loop(kernel, capacity, args, self.model.device,
+                    resident_threads(kernel, self.model.device) or self.workers)
 
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
@@ -295,7 +288,8 @@ class CollisionPipeline:
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        self.queue_counts.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
+        work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
+        work.passing.n.zero_()
         with self._beside(main, side):
             h_out.used[2:3].zero_()  # the screen's queue
             launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
