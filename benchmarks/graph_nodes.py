@@ -14,7 +14,7 @@ chains of one kind of node, each node depending on the one before (one stream):
 - `<force kernel>_full`: the vertex or edge force kernel (kernels/contact.py) over an empty list
   of a small pour, launched with eight 256-thread blocks per SM (launching.loop_workers' default);
 - `<force kernel>_wave`: the same launched with the threads the device holds at once
-  (launching.resident_threads): the blocks past those find their list done and only add waves;
+  (launching.wave): the blocks past those find their list done and only add waves;
 - `<force kernel>_one_entry`: the same over a list of one entry (the first of its family): the
   latency of one thread's whole evaluation.
 
@@ -42,7 +42,7 @@ import warp as wp
 from bench_pour import build, timed
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
 from dpdem_warp.kernels.integration import advance_step, clear_wrenches
-from dpdem_warp.launching import loop_workers, resident_threads
+from dpdem_warp.launching import loop_workers, wave
 from dpdem_warp.simulator import Simulator
 from pile_tile import REFERENCE_SPEED
 
@@ -119,12 +119,14 @@ def main() -> None:
     h_out.used.zero_()  # empty lists: every thread of the force kernels finds nothing to do
     resources = {}
     for k in (vertex_contact_forces, edge_contact_forces):
-        full = loop_workers(dev)
-        wave = resident_threads(k, dev)
-        resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full, wave_threads=wave)
+        full = (loop_workers(dev), 256)
+        one = wave(k, dev)
+        resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full[0], wave_threads=one.threads,
+                                wave_block=one.block)
         inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
-        for tag, w in (("full", full), ("wave", wave)):
-            chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, inputs=inputs: wp.launch(k, w, [*inputs, w], device=dev))
+        for tag, (w, b) in (("full", full), ("wave", one)):
+            chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, b=b, inputs=inputs:
+                                        wp.launch(k, w, [*inputs, w], device=dev, block_dim=b))
     wp.load_module(device=dev)
     rows = {}
     for name, node in chains.items():
@@ -133,10 +135,10 @@ def main() -> None:
     # one entry in each family's list: the latency of one thread's whole evaluation
     h_out.used.assign(np.array([h_out.used.numpy()[0], 1, 1], dtype=np.int32))
     for k in (vertex_contact_forces, edge_contact_forces):
-        w = resident_threads(k, dev)
+        w, b = wave(k, dev)
         inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
-        t = time_graph(lambda k=k, w=w, inputs=inputs: [wp.launch(k, w, [*inputs, w], device=dev) for _ in range(nodes)],
-                       args.repeats, dev)
+        t = time_graph(lambda k=k, w=w, b=b, inputs=inputs:
+                       [wp.launch(k, w, [*inputs, w], device=dev, block_dim=b) for _ in range(nodes)], args.repeats, dev)
         rows[f"{k.key}_one_entry"] = t / nodes
     parts = step_parts(dev, nodes, args.repeats)
     info = dict(device=dev.name, alias=dev.alias, sm_count=dev.sm_count, warp=wp.__version__, host=platform.node(),

@@ -3,53 +3,72 @@ a list, so a launch does not depend on a count held on the device (capturable in
 from __future__ import annotations
 
 import functools
+from typing import NamedTuple
 
 import warp as wp
 
-BLOCK = 256  # threads per block of every launch (Warp's default block_dim)
-FILL_BLOCKS = 8  # blocks per SM of a looping launch over a count on the device (2,048 threads: sm_80, sm_90)
+BLOCK = 256  # threads per block of a launch whose shape no register count sets (Warp's default block_dim)
+FILL_BLOCKS = 8  # 256-thread blocks per SM of a looping launch over a count on the device (2,048 threads)
 REGISTERS_PER_SM = 65536  # register file of an SM, in 32-bit registers (sm_50 to sm_120)
 REGISTER_UNIT = 8  # registers per thread are allocated in multiples of 8 (256 per warp)
+WARPS_PER_SM = 64  # resident warps of an SM at most (2,048 threads: sm_80, sm_90)
+BLOCKS_PER_SM = 32  # resident blocks of an SM at most (sm_80, sm_90)
+WAVE_BLOCKS = (256, 128)  # threads per block a one-wave launch may take, largest first (Warp compiles a
+# module once per block size it is launched with: two sizes, two compiles)
 
 
 def loop_workers(device, items: int | None = None) -> int:
     """Threads of a looping launch. On a GPU: `items` (one thread per item, for a count the host
     knows), else FILL_BLOCKS 256-thread blocks per SM, enough to fill it whatever the count on
-    the device (resident_threads caps that per kernel). One thread on the CPU, where every
-    thread of a launch copies the kernel's struct arguments (~70 ns each)."""
+    the device (wave caps that per kernel). One thread on the CPU, where every thread of a
+    launch copies the kernel's struct arguments (~70 ns each)."""
     d = wp.get_device(device)
     if not d.is_cuda:
         return 1
     return max(1, int(items)) if items is not None else FILL_BLOCKS * d.sm_count * BLOCK
 
 
-def blocks_per_sm(registers: int) -> int:
-    """256-thread blocks of a kernel using `registers` per thread that one SM holds at once, by
-    its register file, at most FILL_BLOCKS."""
+class Wave(NamedTuple):
+    """One wave of a looping launch on a GPU: `threads` in all, in blocks of `block`."""
+
+    threads: int
+    block: int
+
+
+def wave_shape(registers: int) -> tuple[int, int]:
+    """(threads per block, blocks per SM) of one wave of a kernel using `registers` per thread:
+    the most threads an SM holds at once (by its register file, allocated per warp, its 64 warps
+    and its 32 blocks), in the largest block of WAVE_BLOCKS that reaches that many. 256-thread
+    blocks alone waste what is left of the file: at 162 registers it holds 12 warps, as three
+    128-thread blocks, but one 256-thread block (8 warps)."""
     warp_registers = -(-max(registers, 1) // REGISTER_UNIT) * REGISTER_UNIT * 32
-    return max(1, min(FILL_BLOCKS, REGISTERS_PER_SM // (warp_registers * (BLOCK // 32))))
+    warps = min(WARPS_PER_SM, REGISTERS_PER_SM // warp_registers)
+    shapes = [(block, min(BLOCKS_PER_SM, warps // (block // 32))) for block in WAVE_BLOCKS]
+    return max(shapes, key=lambda s: s[0] * s[1])  # the first (largest block) of the most threads
 
 
 @functools.lru_cache(maxsize=None)
-def _resident_threads(kernel, device_alias: str) -> int:
+def _wave(kernel, device_alias: str) -> Wave:
     d = wp.get_device(device_alias)
-    return blocks_per_sm(wp.get_cuda_kernel_properties(kernel, d)["register_count"]) * BLOCK * d.sm_count
+    block, blocks = wave_shape(wp.get_cuda_kernel_properties(kernel, d)["register_count"])
+    return Wave(block * blocks * d.sm_count, block)
 
 
-def resident_threads(kernel, device) -> int | None:
-    """Threads of a looping launch of `kernel` over a count held on a CUDA device: as many as
-    the device runs at once for the kernel's register use (None on the CPU). More threads only
-    add waves of blocks that find the list done: on the H100 a force kernel (one block per SM)
-    over an empty list took 4.2 µs launched with eight blocks per SM and 2.0 µs with one wave,
-    and the 1e6 pour 9.600 against 9.317 ms per step (docs/model-notes.md, fourteenth session)."""
+def wave(kernel, device) -> Wave | None:
+    """The looping launch of `kernel` over a count held on a CUDA device: as many threads as the
+    device runs at once for the kernel's register use, in blocks that fill the register file
+    (wave_shape); None on the CPU. More threads only add waves of blocks that find the list
+    done: on the H100 a force kernel (one block per SM) over an empty list took 4.2 µs launched
+    with eight blocks per SM and 2.0 µs with one wave, and the 1e6 pour 9.600 against 9.317 ms
+    per step (docs/model-notes.md, fourteenth session)."""
     d = wp.get_device(device)
     if not d.is_cuda:
         return None
-    return _resident_threads(kernel, d.alias)
+    return _wave(kernel, d.alias)
 
 
-def launch_loop(kernel, capacity: int, args: list, device, workers: int) -> None:
-    """Launch a looping kernel over at most `capacity` items: min(capacity, workers) threads, the
-    thread count passed as the kernel's last argument."""
+def launch_loop(kernel, capacity: int, args: list, device, workers: int, block: int = BLOCK) -> None:
+    """Launch a looping kernel over at most `capacity` items: min(capacity, workers) threads in
+    blocks of `block`, the thread count passed as the kernel's last argument."""
     w = max(1, min(int(capacity), workers))
-    wp.launch(kernel, w, [*args, w], device=device)
+    wp.launch(kernel, w, [*args, w], device=device, block_dim=block)
