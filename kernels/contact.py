@@ -22,7 +22,7 @@ first, as a hint (narrow_phase.hinted_hit).
 import warp as wp
 
 from .accumulate import add_scalar, add_wrench
-from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin
+from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin, unit
 from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
 from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
                            plane_distance, vertex_vs_polyhedron_hinted)
@@ -259,18 +259,19 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
         return out
     n_p = -h.normal
     sm = support_margin(geom, sv, kv, wp.quat_rotate(R_pv, n_p))
-    out.weight = F1 - ramp(sm.value / blend)
+    inv_blend = F1 / blend  # products, not divisions: the slope is mostly an exact zero (geometry.unit)
+    out.weight = F1 - ramp(sm.value * inv_blend)
     out.rstar = rv
     out.n = wp.quat_rotate(qp, n_p)
     out.c = wp.quat_rotate(qp, HALF * (p + rv * n_p + h.point - rp * n_p)) + xp
     out.valid = int(out.weight > F0)
-    slope = ramp_slope(sm.value / blend) / blend  # -dw/dm
+    slope = ramp_slope(sm.value * inv_blend) * inv_blend  # -dw/dm
     if slope > F0:
         e = wp.vec3d(F0, F0, F0)
         if h.kind == KIND_EDGE:
             ev = geom.edge_v[geom.edge_start[sp] + h.feature]
             v0 = geom.vert_start[sp]
-            e = wp.quat_rotate(qp, wp.normalize(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
+            e = wp.quat_rotate(qp, unit(geom.vert[v0 + ev[1]] - geom.vert[v0 + ev[0]]))
         # the floor keeps the gradient finite when a vertex nears P's edge deep inside the overlap
         mg = margin_gradient(h.kind, out.n, wp.quat_rotate(qv, sm.direction), e,
                              wp.max(h.sep, wp.float64(0.05) * gap), wp.quat_rotate(qv, vb), wp.quat_rotate(qp, h.point))

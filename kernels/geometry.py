@@ -101,6 +101,19 @@ def point_in_face(g: ShapeGeometry, shape: int, face: int, p: wp.vec3d, tol: wp.
 
 
 @wp.func
+def unit(v: wp.vec3d) -> wp.vec3d:
+    """v / |v|, zero for v = 0 (as wp.normalize), by one reciprocal and three products. On a GPU a
+    float64 division whose numerator is zero takes a slow path (a call of ~90 instructions), and
+    body-frame edges and normals have exact zero components: on the H100 (1e4 pile, Nsight
+    Compute) that slow path was 21 % of the edge force kernel's instructions and 6 % of the
+    vertex one's, from wp.normalize and vector-by-scalar divisions (docs/model-notes.md)."""
+    length = wp.length(v)
+    if length > F0:
+        return v * (F1 / length)
+    return wp.vec3d(F0, F0, F0)
+
+
+@wp.func
 def closest_on_segment(p: wp.vec3d, a: wp.vec3d, b: wp.vec3d) -> wp.float64:
     """Parameter t in [0, 1] of the point of segment ab closest to p."""
     e = b - a

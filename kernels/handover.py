@@ -7,7 +7,7 @@ m = n·d; margin_gradient gives ∂m over the rigid motions of both bodies. Floa
 """
 import warp as wp
 
-from .geometry import F0, F1, closest_on_segment, ramp, ramp_slope
+from .geometry import F0, F1, closest_on_segment, ramp, ramp_slope, unit
 from .narrow_phase import KIND_EDGE, KIND_FACE
 
 wp.set_module_options({"enable_backward": False})
@@ -18,15 +18,16 @@ def end_margin(v: wp.vec3d, u: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> wp.float
     """Support margin of segment end v (other end u) toward segment b: 0 when the closest point
     of the segment to b reaches v (where v's own vertex sub-contact takes over)."""
     q = b0 + closest_on_segment(v, b0, b1) * (b1 - b0)
-    return wp.dot(wp.normalize(u - v), wp.normalize(q - v))
+    return wp.dot(unit(u - v), unit(q - v))
 
 
 @wp.func
 def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64) -> wp.float64:
     """Weight of an edge-edge sub-contact: 1 away from the edge ends, 0 when its closest points
     reach an end, where the vertex sub-contact (whose weight rises there) takes over."""
-    w = ramp(end_margin(a0, a1, b0, b1) / blend) * ramp(end_margin(a1, a0, b0, b1) / blend)
-    return w * ramp(end_margin(b0, b1, a0, a1) / blend) * ramp(end_margin(b1, b0, a0, a1) / blend)
+    k = F1 / blend  # products, not divisions (geometry.unit)
+    w = ramp(end_margin(a0, a1, b0, b1) * k) * ramp(end_margin(a1, a0, b0, b1) * k)
+    return w * ramp(end_margin(b0, b1, a0, a1) * k) * ramp(end_margin(b1, b0, a0, a1) * k)
 
 
 @wp.struct
@@ -47,18 +48,18 @@ def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) ->
     with v, s0 and s1 while τ is inside (0, 1), and is an end of s otherwise."""
     out = MarginWithGradient()
     e = s1 - s0
-    ee = wp.dot(e, e)
-    tau = wp.dot(v - s0, e) / ee
+    inv_ee = F1 / wp.dot(e, e)  # reciprocals, then products (geometry.unit)
+    tau = wp.dot(v - s0, e) * inv_ee
     t = wp.clamp(tau, F0, F1)
     U = u - v
     W = s0 + t * e - v
-    lu = wp.length(U)
-    lw = wp.max(wp.length(W), wp.float64(1.0e-300))
-    uh = U / lu
-    wh = W / lw
+    inv_lu = F1 / wp.length(U)
+    inv_lw = F1 / wp.max(wp.length(W), wp.float64(1.0e-300))
+    uh = U * inv_lu
+    wh = W * inv_lw
     m = wp.dot(uh, wh)
-    gu = (wh - m * uh) / lu
-    gw = (uh - m * wh) / lw
+    gu = (wh - m * uh) * inv_lu
+    gw = (uh - m * wh) * inv_lw
     zero = wp.vec3d(F0, F0, F0)
     out.value = m
     out.du = gu
@@ -70,7 +71,7 @@ def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) ->
     elif tau >= F1:
         out.ds1 = gw
     else:
-        c = wp.dot(gw, e) / ee
+        c = wp.dot(gw, e) * inv_ee
         r = c * (v - s0) - wp.float64(2.0) * c * tau * e
         out.dv = out.dv + c * e
         out.ds0 = (F1 - tau) * gw - c * e - r
@@ -97,14 +98,15 @@ def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
     m2 = end_margin_gradient(a1, a0, b0, b1)
     m3 = end_margin_gradient(b0, b1, a0, a1)
     m4 = end_margin_gradient(b1, b0, a0, a1)
-    r1 = ramp(m1.value / blend)
-    r2 = ramp(m2.value / blend)
-    r3 = ramp(m3.value / blend)
-    r4 = ramp(m4.value / blend)
-    c1 = ramp_slope(m1.value / blend) / blend * r2 * r3 * r4
-    c2 = ramp_slope(m2.value / blend) / blend * r1 * r3 * r4
-    c3 = ramp_slope(m3.value / blend) / blend * r1 * r2 * r4
-    c4 = ramp_slope(m4.value / blend) / blend * r1 * r2 * r3
+    k = F1 / blend  # products, not divisions: a ramp's slope is mostly an exact zero (geometry.unit)
+    r1 = ramp(m1.value * k)
+    r2 = ramp(m2.value * k)
+    r3 = ramp(m3.value * k)
+    r4 = ramp(m4.value * k)
+    c1 = ramp_slope(m1.value * k) * k * r2 * r3 * r4
+    c2 = ramp_slope(m2.value * k) * k * r1 * r3 * r4
+    c3 = ramp_slope(m3.value * k) * k * r1 * r2 * r4
+    c4 = ramp_slope(m4.value * k) * k * r1 * r2 * r3
     out = EndWeightGradient()
     out.a0 = c1 * m1.dv + c2 * m2.du + c3 * m3.ds0 + c4 * m4.ds0
     out.a1 = c1 * m1.du + c2 * m2.dv + c3 * m3.ds1 + c4 * m4.ds1
@@ -139,12 +141,13 @@ def margin_gradient(kind: int, n: wp.vec3d, d: wp.vec3d, e: wp.vec3d, length: wp
     out.tp = -dxn
     if kind == KIND_FACE:
         return out
+    inv = F1 / length  # a product, not a division (geometry.unit)
     if kind == KIND_EDGE:
         k = wp.cross(n, e)
-        g = (wp.dot(d, k) / length) * k
+        g = (wp.dot(d, k) * inv) * k
         out.tp = wp.cross(r_q, g) - wp.dot(d, e) * wp.cross(e, n)
     else:
-        g = (d - wp.dot(n, d) * n) / length
+        g = (d - wp.dot(n, d) * n) * inv
         out.tp = wp.cross(r_q, g)
     out.xv = -g
     out.tv = dxn - wp.cross(r_p, g)

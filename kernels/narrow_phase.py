@@ -13,7 +13,7 @@ normal, out of A) with plane_distance (depth of a point inside a base polyhedron
 """
 import warp as wp
 
-from .geometry import F0, F1, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, point_in_face
+from .geometry import F0, F1, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, point_in_face, unit
 
 wp.set_module_options({"enable_backward": False})
 
@@ -106,7 +106,7 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
             best_t = t
             best_e = e
     hit.sep = best_d
-    hit.normal = (p - best_q) / wp.max(best_d, wp.float64(1.0e-300))
+    hit.normal = (p - best_q) * (F1 / wp.max(best_d, wp.float64(1.0e-300)))  # see geometry.unit
     hit.point = best_q
     hit.kind = KIND_EDGE
     hit.feature = best_e
@@ -179,7 +179,7 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
         if d <= margin:
             return hit
         hit.sep = d
-        hit.normal = (p - q) / d
+        hit.normal = (p - q) * (F1 / d)
         hit.point = q
     elif kind == KIND_VERTEX:
         # p - v in the vertex's normal cone: against every edge direction at v
@@ -202,7 +202,7 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
                 return hit
             w = bit_walk_next(w)
         hit.sep = d
-        hit.normal = rel / d
+        hit.normal = rel * (F1 / d)
         hit.point = v
     else:
         return hit
@@ -411,7 +411,7 @@ def crossed_normal(geom: ShapeGeometry, sa: int, sb: int, efa: wp.vec2i, eb: int
     efb = geom.edge_f[geom.edge_start[sb] + eb]
     na1 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[0]])
     na2 = wp.quat_rotate_inv(R_ba, geom.face_normal[fa0 + efa[1]])
-    n = wp.normalize(wp.cross(a1 - a0, b1 - b0))
+    n = unit(wp.cross(a1 - a0, b1 - b0))
     if wp.dot(n, na1 + na2) < F0:
         n = -n
     out.n = n
