@@ -3,7 +3,7 @@
 Compiles the kernel modules to PTX for one architecture with Warp's ahead-of-time compiler (NVRTC,
 bundled with warp-lang), then assembles each with ``ptxas -v`` (CUDA toolkit, must be on PATH)
 and prints, per kernel: registers per thread, stack frame, spill stores/loads, and the resident
-threads per SM that the register count allows (65,536 registers per SM on sm_80/sm_90).
+threads per SM of a one-wave looping launch at that register count (dpdem_warp.launching.wave_shape).
 A high register count and spills mean few resident warps, so a long per-thread narrow phase is
 latency-bound on the GPU; this is the quick check of a kernel change when no GPU is at hand.
 
@@ -23,8 +23,17 @@ from pathlib import Path
 
 import warp as wp
 
+import dpdem_warp  # named in the output: the copy compiled (the script's folder, not the checkout, is on sys.path)
+from dpdem_warp.launching import wave_shape
+
 MODULES = ["contact", "contact_candidates", "pair_cull", "broad_phase", "bond", "integration", "block_control"]
-REGISTERS_PER_SM = 65536
+
+
+def wave_threads_per_sm(registers: int) -> int:
+    """Threads an SM holds at once in a looping launch of a kernel of that register count, in
+    the blocks dpdem_warp.launching.wave gives it."""
+    block, blocks = wave_shape(registers)
+    return block * blocks
 
 
 def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
@@ -61,7 +70,7 @@ def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
         regs = k.get("registers", 0)
         out.append(dict(kernel=re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", k["entry"]), registers=regs,
                         stack_bytes=k.get("cumulative_stack_bytes", own[0]), spill_stores=own[1], spill_loads=own[2],
-                        resident_threads_per_sm=min(2048, REGISTERS_PER_SM // max(regs, 1) // 32 * 32)))
+                        resident_threads_per_sm=wave_threads_per_sm(regs)))
     return out
 
 
@@ -83,7 +92,8 @@ def main() -> None:
             for path in wp.compile_aot_module(mod, arch=args.arch, module_dir=Path(tmp) / name, use_ptx=True):
                 for k in ptx_resources(Path(path), args.arch, ptxas):
                     rows.append(dict(module=name, **k))
-    print(f"\nCUDA kernel resources, sm_{args.arch}, Warp {wp.__version__} (NVRTC PTX, {ptxas})")
+    print(f"\nCUDA kernel resources, sm_{args.arch}, Warp {wp.__version__} (NVRTC PTX, {ptxas}), "
+          f"dpdem_warp from {Path(dpdem_warp.__file__).parent}")
     print(f"{'module':12s} {'kernel':28s} {'regs':>5s} {'stack B':>8s} {'spill st':>9s} {'spill ld':>9s} {'threads/SM':>10s}")
     for r in rows:
         print(f"{r['module']:12s} {r['kernel']:28s} {r.get('registers', 0):5d} {r.get('stack_bytes', 0):8d} "
