@@ -49,11 +49,26 @@ class ShapeGeometry:
     aabb_half: wp.array(dtype=wp.vec3d)
 
 
+_LOWEST_BIT = """
+#if defined(__CUDA_ARCH__)
+    return __ffsll((long long)bits) - 1;
+#else
+    return __builtin_ctzll(bits);
+#endif
+"""
+
+
+@wp.func_native(_LOWEST_BIT)
+def lowest_bit(bits: wp.uint64) -> int:
+    """Index of the lowest set bit of bits (not 0): one instruction pair on a GPU (__ffsll), a
+    count of trailing zeros on the CPU."""
+    ...
+
+
 @wp.struct
 class BitWalk:
     """A walk over the set bits of a uint64, lowest first: index and mask of the current bit,
-    rest the bits not yet visited (current included); done when rest is 0. The mask runs along
-    with the index (a shift by a loop index cost ~18 ns per step in CPU-compiled loops)."""
+    rest the bits not yet visited (current included); done when rest is 0."""
 
     rest: wp.uint64
     mask: wp.uint64
@@ -62,10 +77,13 @@ class BitWalk:
 
 @wp.func
 def bit_seek(w: BitWalk) -> BitWalk:
+    """At the lowest bit of w.rest, found at once (lowest_bit). Stepping the mask one bit at a time
+    to the next set bit was 40 % or more of the edge-pair count kernel's instructions on the H100
+    (integer ops: 1e4 pile, Nsight Compute, docs/model-notes.md)."""
     out = w
-    while out.rest != wp.uint64(0) and (out.rest & out.mask) == wp.uint64(0):
-        out.mask = out.mask << wp.uint64(1)
-        out.index += 1
+    if out.rest != wp.uint64(0):
+        out.index = lowest_bit(out.rest)
+        out.mask = wp.uint64(1) << wp.uint64(out.index)
     return out
 
 
