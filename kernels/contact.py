@@ -573,13 +573,15 @@ def add_entry_force(bodies: Bodies, law: ContactLaw, p: PairPose, g: SubGeometry
 def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
-    entry: a fixed launch whatever the count (capturable; one thread on the CPU,
-    launching.loop_workers). Only that family's path is compiled in (ptxas sm_90: vertex 162
-    registers, edge 242). No register cap: with the feature hint, the H100 (1e5-body settled
+    entry: a fixed launch whatever the count (capturable; on a GPU one wave, launching.wave; one
+    thread on the CPU). Only that family's path is compiled in (ptxas sm_90: vertex 162
+    registers, edge 236). No register cap: with the feature hint, the H100 (1e5-body settled
     pile, e49af4e, 154 registers then) ran the vertex kernel in 0.661 ms uncapped against 0.690 at
     128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at 80 and 0.915 at 64; the edge
     kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
-    (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
+    (benchmarks/results/h100_e49af4e_vs_e59bde5.json); in 128-thread blocks (12 warps per SM) the
+    edge kernel capped at 168 registers was no faster than uncapped in 256-thread blocks (8 warps)
+    (benchmarks/results/h100_session15.json)."""
 
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
