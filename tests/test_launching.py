@@ -10,7 +10,7 @@ from dpdem_warp.launching import loop_workers, wave, wave_shape
 
 
 @pytest.mark.parametrize("registers, shape", [
-    (242, (256, 1)),  # the edge force kernel: 248 × 32 = 7,936 registers a warp, 8 warps fit
+    (236, (256, 1)),  # the edge force kernel: 240 × 32 = 7,680 registers a warp, 8 warps fit
     (162, (128, 3)),  # the vertex force kernel: 12 warps fit, 256-thread blocks hold only 8 of them
     (128, (256, 2)),  # exactly 16 warps
     (88, (128, 5)),   # 23 warps fit: 256-thread blocks hold 16, 128-thread ones 20
