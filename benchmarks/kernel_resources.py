@@ -9,6 +9,7 @@ latency-bound on the GPU; this is the quick check of a kernel change when no GPU
 
     python benchmarks/kernel_resources.py                      # sm_90 (H100/H200), all modules
     python benchmarks/kernel_resources.py --modules contact --json out.json
+    python benchmarks/kernel_resources.py --modules contact --cubin cubins   # + cubins with line info
 """
 from __future__ import annotations
 
@@ -79,12 +80,23 @@ def main() -> None:
     ap.add_argument("--arch", type=int, default=90)
     ap.add_argument("--modules", nargs="+", default=MODULES, choices=MODULES)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--cubin", type=Path, default=None,
+                    help="also write each module's cubin, compiled by NVRTC with line information, into this folder: "
+                         "the code a GPU run of the same Warp loads (with wp.config.lineinfo), for `nvdisasm -gi` and "
+                         "benchmarks/sass_summary.py --lines")
     args = ap.parse_args()
     ptxas = shutil.which("ptxas")
     if ptxas is None:
         raise SystemExit("ptxas not found on PATH (it comes with the CUDA toolkit)")
     wp.config.quiet = True
     wp.init()
+    if args.cubin is not None:
+        wp.config.lineinfo = True
+        for name in args.modules:
+            mod = importlib.import_module(f"dpdem_warp.kernels.{name}")
+            for path in wp.compile_aot_module(mod, arch=args.arch, module_dir=args.cubin / name, use_ptx=False):
+                print(f"cubin: {path}")
+        wp.config.lineinfo = False
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.modules:
