@@ -2,7 +2,7 @@
 run, on the same machine, interleaved (timings on the shared GPU machines are only comparable so).
 
     python benchmarks/revisions.py stage 9639188 worktree      # here: package trees in .gpu/pk/<name>
-    python benchmarks/revisions.py run --rounds 2 --out $OUT 9639188 worktree -- \\
+    python benchmarks/revisions.py run --rounds 2 --out /tmp/r --pack $OUT/r.tgz 9639188 worktree -- \\
         bench_pour.py --device cuda:0 --sizes 1e6 --warmup 30 --out {out}   # on the GPU machine
 
 `stage` writes, for each git revision, `git archive REV dpdem_warp kernels` laid out as installed
@@ -10,8 +10,10 @@ run, on the same machine, interleaved (timings on the shared GPU machines are on
 .gpu/pk (git-ignored), which a device call carries. `run` runs the benchmark script of this
 checkout (the same options for every version) once per revision and round, in the order rev1,
 rev2, ..., rev1, rev2, ..., with that revision's tree first on PYTHONPATH; `{out}` in the script's
-arguments becomes OUT/<name>_r<round>.json. It prints each run's last lines (the benchmark's table)
-and the revision each came from.
+arguments becomes OUT/<name>_r<round>.json, and the run's whole output OUT/<name>_r<round>.log. It
+prints each run's last lines (the benchmark's table) and the revision each came from. `--pack`
+rewrites a gzipped tar of OUT after every run: a device call returns at most 8 files, so keep OUT
+outside $OUT and the tar inside it, and a call cut short still returns the runs done.
 """
 from __future__ import annotations
 
@@ -48,8 +50,19 @@ def stage(revs: list[str]) -> None:
         print(f"staged {rev} in {dst.relative_to(ROOT)}")
 
 
-def run(revs: list[str], rounds: int, out: Path, script: list[str], timeout: float) -> int:
-    """The benchmark once per revision and round, interleaved; returns the number of failed runs."""
+def pack(folder: Path, archive: Path) -> None:
+    """folder as a gzipped tar at archive, written then renamed (a kill leaves the last whole one)."""
+    partial = archive.with_name(archive.name + ".partial")
+    with tarfile.open(partial, "w:gz") as t:
+        t.add(folder, arcname=folder.name)
+    partial.replace(archive)
+
+
+def run(revs: list[str], rounds: int, out: Path, script: list[str], timeout: float, archive: Path | None = None) -> int:
+    """The benchmark once per revision and round, interleaved, each run's output kept beside its
+    JSON (<rev>_r<round>.log); with an archive, the folder is packed there after every run (a
+    device call returns at most 8 files: keep the folder outside $OUT and the archive in it).
+    Returns the number of failed runs."""
     if not script or "{out}" not in " ".join(script):
         raise SystemExit("give the benchmark after `--`, with {out} where its JSON path goes")
     missing = [r for r in revs if not (STAGE / r / "dpdem_warp").is_dir()]
@@ -71,8 +84,11 @@ def run(revs: list[str], rounds: int, out: Path, script: list[str], timeout: flo
                 code = "timeout"
                 text = err.stdout.decode() if isinstance(err.stdout, bytes) else (err.stdout or "")
             failed += code != 0
+            (out / f"{rev}_r{k}.log").write_text(text)
             print(f"--- {rev} round {k}: exit {code}")
             print("\n".join(text.strip().splitlines()[-8:]))
+            if archive is not None:
+                pack(out, archive)
     return failed
 
 
@@ -85,6 +101,7 @@ def main() -> None:
     r.add_argument("--rounds", type=int, default=1)
     r.add_argument("--out", type=Path, required=True, help="folder of the JSON results")
     r.add_argument("--timeout", type=float, default=300.0, help="seconds per run")
+    r.add_argument("--pack", type=Path, default=None, help="gzipped tar of --out, rewritten after every run")
     r.add_argument("revs", nargs="+")
     argv = sys.argv[1:]
     script = []
@@ -95,7 +112,7 @@ def main() -> None:
     if args.cmd == "stage":
         stage(args.revs)
     else:
-        sys.exit(1 if run(args.revs, args.rounds, args.out, script, args.timeout) else 0)
+        sys.exit(1 if run(args.revs, args.rounds, args.out, script, args.timeout, args.pack) else 0)
 
 
 if __name__ == "__main__":
