@@ -12,7 +12,8 @@ chains of one kind of node, each node depending on the one before (one stream):
 - `if_else`:    a conditional node with both branches (flag 0: the else branch, one kernel_1);
 - `if_in_if`:   a conditional node (flag 0, its else branch running) holding an if_false;
 - `<force kernel>_full`: the vertex or edge force kernel (kernels/contact.py) over an empty list
-  of a small pour, launched with eight 256-thread blocks per SM (launching.loop_workers' default);
+  of a small pour, launched with eight 256-thread blocks per SM (the looping launches before the
+  fourteenth session);
 - `<force kernel>_wave`: the same launched with the threads the device holds at once
   (launching.wave): the blocks past those find their list done and only add waves;
 - `<force kernel>_one_entry`: the same over a list of one entry (the first of its family): the
@@ -42,7 +43,7 @@ import warp as wp
 from bench_pour import build, timed
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
 from dpdem_warp.kernels.integration import advance_step, clear_wrenches
-from dpdem_warp.launching import loop_workers, wave
+from dpdem_warp.launching import wave
 from dpdem_warp.simulator import Simulator
 from pile_tile import REFERENCE_SPEED
 
@@ -119,7 +120,7 @@ def main() -> None:
     h_out.used.zero_()  # empty lists: every thread of the force kernels finds nothing to do
     resources = {}
     for k in (vertex_contact_forces, edge_contact_forces):
-        full = (loop_workers(dev), 256)
+        full = (8 * dev.sm_count * 256, 256)  # eight 256-thread blocks per SM
         one = wave(k, dev)
         resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full[0], wave_threads=one.threads,
                                 wave_block=one.block)

@@ -16,7 +16,7 @@ from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex
                                          list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
                                          screen_vertex_entries, write_edge_pairs)
 from .kernels.pair_cull import cull_pairs
-from .launching import launch_loop, loop_workers, wave
+from .launching import launch_loop, wave
 
 
 class CollisionPipeline:
@@ -133,7 +133,6 @@ class CollisionPipeline:
             queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
             queue.n = wp.zeros(1, dtype=wp.int32, device=dev)
             setattr(self.edge_work, name, queue)
-        self.workers = loop_workers(dev)  # threads of the looping kernels where wave has none (CPU)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
         self.motion.x_pairs = wp.zeros_like(state.x)
@@ -238,14 +237,10 @@ class CollisionPipeline:
             yield
 
     def _launch(self, kernel, capacity, args):
-        """A looping kernel (launching.launch_loop) over at most capacity items: on a GPU one wave,
-        as many threads as the device holds at once, in blocks that fill its register file
-        (launching.wave); on the CPU one thread."""
+        """A looping kernel (launching.launch_loop) over at most capacity items, in one wave
+        (launching.wave: on a GPU the threads it holds at once, on the CPU one)."""
         w = wave(kernel, self.model.device)
-        if w is None:
-            launch_loop(kernel, capacity, args, self.model.device, self.workers)
-        else:
-            launch_loop(kernel, capacity, args, self.model.device, w.threads, w.block)
+        launch_loop(kernel, capacity, args, self.model.device, w.threads, w.block)
 
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,

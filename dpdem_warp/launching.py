@@ -8,7 +8,6 @@ from typing import NamedTuple
 import warp as wp
 
 BLOCK = 256  # threads per block of a launch whose shape no register count sets (Warp's default block_dim)
-FILL_BLOCKS = 8  # 256-thread blocks per SM of a looping launch over a count on the device (2,048 threads)
 REGISTERS_PER_SM = 65536  # register file of an SM, in 32-bit registers (sm_50 to sm_120)
 REGISTER_UNIT = 8  # registers per thread are allocated in multiples of 8 (256 per warp)
 WARPS_PER_SM = 64  # resident warps of an SM at most (2,048 threads: sm_80, sm_90)
@@ -17,19 +16,15 @@ WAVE_BLOCKS = (256, 128)  # threads per block a one-wave launch may take, larges
 # module once per block size it is launched with: two sizes, two compiles)
 
 
-def loop_workers(device, items: int | None = None) -> int:
-    """Threads of a looping launch. On a GPU: `items` (one thread per item, for a count the host
-    knows), else FILL_BLOCKS 256-thread blocks per SM, enough to fill it whatever the count on
-    the device (wave caps that per kernel). One thread on the CPU, where every thread of a
-    launch copies the kernel's struct arguments (~70 ns each)."""
-    d = wp.get_device(device)
-    if not d.is_cuda:
-        return 1
-    return max(1, int(items)) if items is not None else FILL_BLOCKS * d.sm_count * BLOCK
+def loop_workers(device, items: int) -> int:
+    """Threads of a looping launch over a count the host knows: one per item on a GPU, one thread
+    on the CPU, where every thread of a launch copies the kernel's struct arguments (~70 ns
+    each). A count held on the device takes `wave` instead."""
+    return max(1, int(items)) if wp.get_device(device).is_cuda else 1
 
 
 class Wave(NamedTuple):
-    """One wave of a looping launch on a GPU: `threads` in all, in blocks of `block`."""
+    """One wave of a looping launch: `threads` in all, in blocks of `block`."""
 
     threads: int
     block: int
@@ -54,16 +49,16 @@ def _wave(kernel, device_alias: str) -> Wave:
     return Wave(block * blocks * d.sm_count, block)
 
 
-def wave(kernel, device) -> Wave | None:
-    """The looping launch of `kernel` over a count held on a CUDA device: as many threads as the
-    device runs at once for the kernel's register use, in blocks that fill the register file
-    (wave_shape); None on the CPU. More threads only add waves of blocks that find the list
-    done: on the H100 a force kernel (one block per SM) over an empty list took 4.2 µs launched
-    with eight blocks per SM and 2.0 µs with one wave, and the 1e6 pour 9.600 against 9.317 ms
-    per step (docs/model-notes.md, fourteenth session)."""
+def wave(kernel, device) -> Wave:
+    """The looping launch of `kernel` over a count held on the device. On a GPU as many threads
+    as it runs at once for the kernel's register use, in blocks that fill the register file
+    (wave_shape): more threads only add waves of blocks that find the list done (on the H100 a
+    force kernel over an empty list took 4.2 µs launched with eight 256-thread blocks per SM and
+    2.0 µs with one wave; docs/model-notes.md, fourteenth session). On the CPU one thread
+    (loop_workers)."""
     d = wp.get_device(device)
     if not d.is_cuda:
-        return None
+        return Wave(1, BLOCK)
     return _wave(kernel, d.alias)
 
 

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
-from dpdem_warp.launching import loop_workers, wave, wave_shape
+from dpdem_warp.launching import BLOCK, WARPS_PER_SM, wave, wave_shape
 
 
 @pytest.mark.parametrize("registers, shape", [
@@ -26,7 +26,7 @@ def test_wave_shape_follows_the_occupancy_rules(registers, shape):
 
 def test_wave_of_a_kernel(device):
     if not wp.get_device(device).is_cuda:
-        assert wave(edge_contact_forces, device) is None  # the CPU keeps its one thread
+        assert wave(edge_contact_forces, device) == (1, BLOCK)  # the CPU keeps its one thread
         return
     d = wp.get_device(device)
     for kernel in (vertex_contact_forces, edge_contact_forces):
@@ -34,4 +34,4 @@ def test_wave_of_a_kernel(device):
         w = wave(kernel, d)
         block, blocks = wave_shape(regs)
         assert w == (block * blocks * d.sm_count, block)
-        assert d.sm_count * 128 <= w.threads <= loop_workers(d)
+        assert d.sm_count * 128 <= w.threads <= d.sm_count * WARPS_PER_SM * 32
