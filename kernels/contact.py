@@ -23,7 +23,7 @@ import warp as wp
 
 from .accumulate import add_scalar, add_wrench
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin, unit
-from .handover import edge_end_weight, edge_weight_gradient, margin_gradient
+from .handover import edge_end_weight, margin_gradient
 from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
                            plane_distance, vertex_vs_polyhedron_hinted)
 
@@ -172,7 +172,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     that have passed through each other take their common normal (crossed_normal), and an edge b
     inside P_A whose faces look away from A along the normal (a back edge pushed in) gives no
     sub-contact. The end weight depends on the four segment ends alone; its gradient over them
-    (edge_weight_gradient, analytic) is chained to the rigid motions of A and B. hint: a guess of
+    (handover.edge_end_weight, analytic) is chained to the rigid motions of A and B. hint: a guess of
     the crossing point's closest feature on P_A (see vertex_sub_contact)."""
     out = no_sub_contact(hint)
     ra = geom.radius[sa]
@@ -182,7 +182,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
     evb = geom.edge_v[geom.edge_start[sb] + eb]
     b0 = geom.vert[vb0 + evb[0]]
     b1 = geom.vert[vb0 + evb[1]]
-    eh = edge_vs_edge(a0, a1, b0, b1)
+    eh = edge_vs_edge(a0, a1 - a0, b0, b1 - b0)
     if eh.valid == 0:
         return out
     efa = geom.edge_f[geom.edge_start[sa] + ea]
@@ -218,11 +218,11 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         out.c = wp.quat_rotate(qa, HALF * (h.point + ra * n_a + p - rb * n_a)) + xa
     if out.delta <= F0:
         return out
-    out.weight = edge_end_weight(a0, a1, b0, b1, blend)
+    grad = edge_end_weight(a0, a1, b0, b1, blend)
+    out.weight = grad.value
     out.rstar = wp.sqrt(ra * rb)
     out.valid = int(out.weight > F0)
     if out.weight > F0 and out.weight < F1:
-        grad = edge_weight_gradient(a0, a1, b0, b1, blend)
         g0 = wp.quat_rotate(qb, grad.a0)
         g1 = wp.quat_rotate(qb, grad.a1)
         g2 = wp.quat_rotate(qb, grad.b0)

@@ -27,7 +27,7 @@ from .accumulate import add_count
 from .broad_phase import pair_margin
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
                       pair_pose, vertex_point, vertex_side)
-from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment
+from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
@@ -185,13 +185,13 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
 
 @wp.struct
 class EdgeItem:
-    """An item of the edge-pair work list with its pair and A's edge in B's frame."""
+    """An item of the edge-pair work list with its pair and A's edge in B's frame: from a0 by d."""
 
     slot: int
     ea: int
     p: PairPose
     a0: wp.vec3d
-    a1: wp.vec3d
+    d: wp.vec3d
 
 
 @wp.func
@@ -204,7 +204,7 @@ def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWo
     eva = geom.edge_v[geom.edge_start[sa] + out.ea]
     va0 = geom.vert_start[sa]
     out.a0 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[0]]) + out.p.fr.t_ab
-    out.a1 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab
+    out.d = (wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab) - out.a0
     return out
 
 
@@ -221,9 +221,8 @@ def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.floa
 @wp.func
 def b_edge_hit(geom: ShapeGeometry, it: EdgeItem, eb: int) -> EdgeHit:
     """edge_vs_edge of the item's edge of A and edge eb of B (B's frame)."""
-    evb = geom.edge_v[geom.edge_start[it.p.sb] + eb]
-    vb0 = geom.vert_start[it.p.sb]
-    return edge_vs_edge(it.a0, it.a1, geom.vert[vb0 + evb[0]], geom.vert[vb0 + evb[1]])
+    e = geom.edge_start[it.p.sb] + eb
+    return edge_vs_edge(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e])
 
 
 @wp.func
@@ -252,16 +251,6 @@ def crossing_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64) -> wp.ui
             crossing = crossing | c.mask
         c = bit_walk_next(c)
     return crossing
-
-
-@wp.func
-def bit_count(bits: wp.uint64) -> int:
-    n = int(0)
-    b = bits
-    while b != wp.uint64(0):
-        b = b & (b - wp.uint64(1))
-        n += 1
-    return n
 
 
 @wp.func
@@ -300,7 +289,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         it = edge_item(geom, bodies, pairs, work, i)
         neb = geom.edge_count[it.p.sb]
         bits = crossing_bits(geom, it, work.near_b[it.slot])
-        n = bit_count(bits)
+        n = set_bits(bits)
         for eb in range(EDGE_BITS, neb):
             if far_crossing(geom, it, eb):
                 n += 1

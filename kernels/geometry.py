@@ -37,6 +37,10 @@ class ShapeGeometry:
     face_edge_normal: wp.array(dtype=wp.vec3d)
     face_edge_offset: wp.array(dtype=wp.float64)
     edge_v: wp.array(dtype=wp.vec2i)  # local vertex indices of the edge ends
+    # per edge: its first end (vertex edge_v[0]) and the vector to its second [m], so the edge-pair
+    # count reads an edge of B in one load level (not edge_v, then the two vertices)
+    edge_origin: wp.array(dtype=wp.vec3d)
+    edge_delta: wp.array(dtype=wp.vec3d)
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
     edge_face_bits: wp.array(dtype=wp.uint64)  # per edge: bits of its two faces (faces < 64)
     # per edge, for each of its two faces (edge_f order): its place k in that face's vertex loop,
@@ -62,6 +66,21 @@ _LOWEST_BIT = """
 def lowest_bit(bits: wp.uint64) -> int:
     """Index of the lowest set bit of bits (not 0): one instruction pair on a GPU (__ffsll), a
     count of trailing zeros on the CPU."""
+    ...
+
+
+_SET_BITS = """
+#if defined(__CUDA_ARCH__)
+    return __popcll(bits);
+#else
+    return __builtin_popcountll(bits);
+#endif
+"""
+
+
+@wp.func_native(_SET_BITS)
+def set_bits(bits: wp.uint64) -> int:
+    """Number of set bits of bits: one instruction on a GPU (__popcll), a popcount on the CPU."""
     ...
 
 

@@ -7,32 +7,15 @@ m = n·d; margin_gradient gives ∂m over the rigid motions of both bodies. Floa
 """
 import warp as wp
 
-from .geometry import F0, F1, closest_on_segment, ramp, ramp_slope, unit
+from .geometry import F0, F1, ramp, ramp_slope
 from .narrow_phase import KIND_EDGE, KIND_FACE
 
 wp.set_module_options({"enable_backward": False})
 
 
-@wp.func
-def end_margin(v: wp.vec3d, u: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> wp.float64:
-    """Support margin of segment end v (other end u) toward segment b: 0 when the closest point
-    of the segment to b reaches v (where v's own vertex sub-contact takes over)."""
-    q = b0 + closest_on_segment(v, b0, b1) * (b1 - b0)
-    return wp.dot(unit(u - v), unit(q - v))
-
-
-@wp.func
-def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64) -> wp.float64:
-    """Weight of an edge-edge sub-contact: 1 away from the edge ends, 0 when its closest points
-    reach an end, where the vertex sub-contact (whose weight rises there) takes over."""
-    k = F1 / blend  # products, not divisions (geometry.unit)
-    w = ramp(end_margin(a0, a1, b0, b1) * k) * ramp(end_margin(a1, a0, b0, b1) * k)
-    return w * ramp(end_margin(b0, b1, a0, a1) * k) * ramp(end_margin(b1, b0, a0, a1) * k)
-
-
 @wp.struct
 class MarginWithGradient:
-    """end_margin m and its gradient over the four points it depends on (same frame) [1/m]."""
+    """An end margin m and its gradient over the four points it depends on (same frame) [1/m]."""
 
     value: wp.float64
     dv: wp.vec3d
@@ -43,7 +26,9 @@ class MarginWithGradient:
 
 @wp.func
 def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) -> MarginWithGradient:
-    """m = û·ŵ with U = u − v, W = q − v, q the point of segment s closest to v: dm = gUᵀdU + gWᵀdW,
+    """End margin of segment end v (other end u) toward segment s, the support margin of v there:
+    0 when the point of s closest to v reaches v, where v's own vertex sub-contact takes over.
+    m = û·ŵ with U = u − v, W = q − v, q the point of segment s closest to v: dm = gUᵀdU + gWᵀdW,
     gU = (ŵ − m û)/|U|, gW = (û − m ŵ)/|W|; q = s0 + τ e (e = s1 − s0, τ = (v − s0)·e/e·e) moves
     with v, s0 and s1 while τ is inside (0, 1), and is an end of s otherwise."""
     out = MarginWithGradient()
@@ -80,9 +65,11 @@ def end_margin_gradient(v: wp.vec3d, u: wp.vec3d, s0: wp.vec3d, s1: wp.vec3d) ->
 
 
 @wp.struct
-class EndWeightGradient:
-    """∂w/∂(segment ends) of edge_end_weight, in the frame of the ends [1/m]."""
+class EndWeight:
+    """Weight of an edge-edge sub-contact and its gradient over the four segment ends (frame of
+    the ends) [1/m]; the gradient is zero where the weight is 0 or 1."""
 
+    value: wp.float64
     a0: wp.vec3d
     a1: wp.vec3d
     b0: wp.vec3d
@@ -90,10 +77,13 @@ class EndWeightGradient:
 
 
 @wp.func
-def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
-                         blend: wp.float64) -> EndWeightGradient:
-    """Product rule over the four end margins of edge_end_weight (exact away from the kinks of the
-    closest-point clamp)."""
+def edge_end_weight(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d, blend: wp.float64) -> EndWeight:
+    """Weight of an edge-edge sub-contact: 1 away from the edge ends, 0 when its closest points
+    reach an end, where the vertex sub-contact (whose weight rises there) takes over; the product
+    of ramps of the four end margins, and inside (0, 1) its gradient by the product rule (exact
+    away from the kinks of the closest-point clamp). Each margin is computed once, with its
+    gradient: computing the margins first and again with gradients inside (0, 1) took the H100's
+    edge force kernel 28.0 against 25.4 µs (1e4 pile) and 360 against 343 µs (1e5)."""
     m1 = end_margin_gradient(a0, a1, b0, b1)
     m2 = end_margin_gradient(a1, a0, b0, b1)
     m3 = end_margin_gradient(b0, b1, a0, a1)
@@ -103,15 +93,22 @@ def edge_weight_gradient(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d,
     r2 = ramp(m2.value * k)
     r3 = ramp(m3.value * k)
     r4 = ramp(m4.value * k)
-    c1 = ramp_slope(m1.value * k) * k * r2 * r3 * r4
-    c2 = ramp_slope(m2.value * k) * k * r1 * r3 * r4
-    c3 = ramp_slope(m3.value * k) * k * r1 * r2 * r4
-    c4 = ramp_slope(m4.value * k) * k * r1 * r2 * r3
-    out = EndWeightGradient()
-    out.a0 = c1 * m1.dv + c2 * m2.du + c3 * m3.ds0 + c4 * m4.ds0
-    out.a1 = c1 * m1.du + c2 * m2.dv + c3 * m3.ds1 + c4 * m4.ds1
-    out.b0 = c1 * m1.ds0 + c2 * m2.ds0 + c3 * m3.dv + c4 * m4.du
-    out.b1 = c1 * m1.ds1 + c2 * m2.ds1 + c3 * m3.du + c4 * m4.dv
+    out = EndWeight()
+    out.value = r1 * r2 * r3 * r4
+    zero = wp.vec3d(F0, F0, F0)
+    out.a0 = zero
+    out.a1 = zero
+    out.b0 = zero
+    out.b1 = zero
+    if out.value > F0 and out.value < F1:
+        c1 = ramp_slope(m1.value * k) * k * r2 * r3 * r4
+        c2 = ramp_slope(m2.value * k) * k * r1 * r3 * r4
+        c3 = ramp_slope(m3.value * k) * k * r1 * r2 * r4
+        c4 = ramp_slope(m4.value * k) * k * r1 * r2 * r3
+        out.a0 = c1 * m1.dv + c2 * m2.du + c3 * m3.ds0 + c4 * m4.ds0
+        out.a1 = c1 * m1.du + c2 * m2.dv + c3 * m3.ds1 + c4 * m4.ds1
+        out.b0 = c1 * m1.ds0 + c2 * m2.ds0 + c3 * m3.dv + c4 * m4.du
+        out.b1 = c1 * m1.ds1 + c2 * m2.ds1 + c3 * m3.du + c4 * m4.dv
     return out
 
 

@@ -232,13 +232,12 @@ class EdgeHit:
 
 
 @wp.func
-def edge_vs_edge(a0: wp.vec3d, a1: wp.vec3d, b0: wp.vec3d, b1: wp.vec3d) -> EdgeHit:
-    """Closest points of segments a and b if they are interior to both and the segments are not
-    parallel (sin² of their angle above 1e-10); parallel pairs are left to the vertex sub-contacts."""
+def edge_vs_edge(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d) -> EdgeHit:
+    """Closest points of segments a = a0 + s d1 and b = b0 + t d2 (s, t in [0, 1]) if they are
+    interior to both and the segments are not parallel (sin² of their angle above 1e-10); parallel
+    pairs are left to the vertex sub-contacts."""
     hit = EdgeHit()
     hit.valid = 0
-    d1 = a1 - a0
-    d2 = b1 - b0
     r = a0 - b0
     aa = wp.dot(d1, d1)
     ee = wp.dot(d2, d2)

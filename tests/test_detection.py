@@ -614,7 +614,7 @@ HANDOVER_FORCE = (
     "every sub-contact normal has a positive component along the closest-point direction (each joins a "
     "point of B to a point of A across the separating slab), so the backward part is the hand-over term "
     "-phi grad(w) that the force kernels add (kernels/handover.py: margin_gradient for vertex support-margin "
-    "weights, edge_weight_gradient for edge-pair end weights): end_margin uses unit(q - v) with |q - v| ~ "
+    "weights, edge_end_weight for edge-pair end weights): an end margin uses unit(q - v) with |q - v| ~ "
     "the base-polyhedron gap, so |grad w| ~ 1/(blend |q - v|) dwarfs k_n delta^1.5 when r >> gap. Measured "
     "before the analytic gradients (energy differences, same model): 14 separated pairs, min cos -0.69; "
     "with law.blend = 1e-6 (sharp weights) no separated failure (min cos +0.78), 37 intersecting ones "

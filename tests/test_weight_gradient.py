@@ -3,7 +3,7 @@
 A sub-contact's elastic energy is U = w φ; the kernel adds −φ ∇w to the Hertz force, with ∇w over
 the rigid motions (x_A, θ_A, x_B, θ_B) given analytically for vertex sub-contacts
 (margin_gradient: vertex on a face, an edge or a vertex of P) and, for edge pairs, by the product
-rule over the four end margins (edge_weight_gradient). Here ∇w is recomputed by central
+rule over the four end margins (edge_end_weight). Here ∇w is recomputed by central
 differences of `sub_contact(...).weight` over the 12 rigid degrees of freedom, on the random pairs of test_detection (every kind
 of closest feature, separations around contact). A dropped or mis-signed term (say the rotation
 of P's edge, or the slide of n along an edge) gives O(1) errors on a large share of the
