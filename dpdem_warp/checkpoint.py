@@ -31,8 +31,9 @@ import numpy as np
 import warp as wp
 
 FORMAT = "dpdem_warp.checkpoint"
-FORMAT_VERSION = 3  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
-# 3: it does not (the pair's tally that replaced it is zero between steps, so it is not stored)
+FORMAT_VERSION = 4  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
+# 3: it does not (the pair's tally that replaced it is zero between steps, so it is not stored);
+# 4: a pair's edge entries are a list (contact/history*/e_head, e_next), not a range (e_start, e_count)
 
 
 class CheckpointError(RuntimeError):

@@ -12,9 +12,8 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list,
-                                         list_sub_contacts, planes_edge_pairs, reserve_edge_pairs,
-                                         screen_vertex_entries, write_edge_pairs)
+from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list, list_sub_contacts,
+                                         planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -98,8 +97,9 @@ class CollisionPipeline:
 
         def history(pool: bool = True):
             h = History()
-            for name in ("v_start", "v_count", "e_start", "e_count"):
+            for name in ("v_start", "v_count"):
                 setattr(h, name, wp.zeros(n * self.M, dtype=wp.int32, device=dev))
+            h.e_head = wp.full(n * self.M, -1, dtype=wp.int32, device=dev)
             h.stiff = wp.zeros(n * self.M, dtype=wp.float64, device=dev)
             size = v_cap + e_cap if pool else 1
             h.slot = wp.zeros(size, dtype=wp.int32, device=dev)
@@ -108,6 +108,8 @@ class CollisionPipeline:
             h.used = wp.zeros(3, dtype=wp.int32, device=dev)
             h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
             h.hint = wp.full(size, -1, dtype=wp.int32, device=dev)
+            h.e_next = wp.full(e_cap if pool else 1, -1, dtype=wp.int32, device=dev)
+            h.e_prev = wp.full(e_cap if pool else 1, -1, dtype=wp.int32, device=dev)
             h.v_cap = v_cap
             return h
 
@@ -123,16 +125,13 @@ class CollisionPipeline:
         # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
         # of B); each list sized as the edge family
         self.edge_work = EdgeWork()
-        for name in ("slot", "edge", "cross_edge", "place", "feature"):
+        for name in ("slot", "edge", "cross_edge"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
-        self.edge_work.tally = wp.zeros(n * self.M, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        for name in ("crossing", "passing"):
-            queue = SlotList()
-            queue.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
-            queue.n = wp.zeros(1, dtype=wp.int32, device=dev)
-            setattr(self.edge_work, name, queue)
+        self.edge_work.crossing = SlotList()
+        self.edge_work.crossing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.crossing.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
         self.motion.x_pairs = wp.zeros_like(state.x)
@@ -162,8 +161,10 @@ class CollisionPipeline:
         self.handover.listed = self.listed
         self.handover.list_due = self.list_due
         self.n_rebuilds = 0
-        # the vertex family's stream beside the edge family's (CUDA; in a captured graph, a branch)
+        # the vertex family's stream beside the edge family's (CUDA; in a captured graph, a branch),
+        # and the event after its screen, which the edge forces wait for (the stiffness sums zeroed)
         self.vertex_stream = wp.Stream(dev) if wp.get_device(dev).is_cuda and concurrent else None
+        self.screened = wp.Event(dev) if self.vertex_stream is not None else None
 
     def _empty_adjacency(self, n):
         a = bp.BondAdjacency()
@@ -194,8 +195,9 @@ class CollisionPipeline:
                   device=dev)
         h = self.hist[self.parity]
         wp.launch(bp.carry_history, n * self.M, [self.pairs, self.pairs_new, h, self.carried], device=dev)
-        for name in ("v_start", "v_count", "e_start", "e_count", "stiff"):
+        for name in ("v_start", "v_count", "e_head", "stiff"):
             wp.copy(getattr(h, name), getattr(self.carried, name))
+        self.hist[1 - self.parity].e_head.fill_(-1)  # its lists are under the old slots: the next step writes that side
         for name in ("count", "other", "bond"):
             wp.copy(getattr(self.pairs, name), getattr(self.pairs_new, name))
         self.relist()
@@ -272,9 +274,9 @@ class CollisionPipeline:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed edge pairs,
         screens the listed vertex sub-contacts and evaluates those that pass. On a GPU with
-        `vertex_stream`, the vertex family runs beside the edge family (screen beside the
-        edge-pair count and planes; the vertex forces, after the reserve pass zeroed the pairs'
-        stiffness sums, beside the write pass and the edge forces), joined before the step goes on.
+        `vertex_stream`, the vertex family (screen, then forces) runs beside the edge family
+        (count, planes, forces); the edge forces wait for the screen, which zeroes the pairs'
+        stiffness sums, and the two join before the step goes on.
         Two conditional nodes rather than one if-else holding the whole pass in each branch: on
         the H100 an if-else node cost 12.5 µs against 5.0 for an if whose flag is down
         (benchmarks/graph_nodes.py, docs/model-notes.md)."""
@@ -287,18 +289,19 @@ class CollisionPipeline:
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        work.crossing.n.zero_()  # the queues fill with atomics: emptied before the count, not by a thread of it
-        work.passing.n.zero_()
+        work.crossing.n.zero_()  # the queue fills with atomics: emptied before the count, not by a thread of it
+        forces = [geom, bodies, law, self.pairs, h_in, h_out]
         with self._beside(main, side):
             h_out.used[2:3].zero_()  # the screen's queue
-            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, h_out])
+            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_out])
+            if side is not None:
+                side.record_event(self.screened)
+            launch(vertex_contact_forces, h_out.v_cap, forces)
         launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
-        launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work])
-        launch(reserve_edge_pairs, pairs, [self.touching, h_out, work, self.errors])
-        with self._beside(main, side):
-            launch(vertex_contact_forces, h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
-        launch(write_edge_pairs, work.place.shape[0], [work, h_out])
-        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, [geom, bodies, law, self.pairs, h_in, h_out])
+        launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work, h_in, h_out, self.errors])
+        if side is not None:
+            main.wait_event(self.screened)
+        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)
         if side is not None:
             main.wait_stream(side)
         if self.diagnostics_on:
@@ -315,13 +318,17 @@ class CollisionPipeline:
         return {"vertex": h.v_cap, "edge": h.slot.shape[0] - h.v_cap, "edge_work": self.edge_work.slot.shape[0]}
 
     def slot_history(self, slot: int) -> tuple[np.ndarray, np.ndarray]:
-        """(features, slips) listed for a pair slot by the last contact pass (host copy, by feature)."""
+        """(features, slips) listed for a pair slot by the last contact pass (host copy, by feature):
+        its vertex entries and its edge list."""
         h = self.hist[self.parity]
-        feature, slip = h.feature.numpy(), h.slip.numpy()
-        ranges = [(int(s.numpy()[slot]), int(c.numpy()[slot])) for s, c in ((h.v_start, h.v_count),
-                                                                             (h.e_start, h.e_count))]
-        feat = np.concatenate([feature[a:a + n] for a, n in ranges])
-        slips = np.concatenate([slip[a:a + n] for a, n in ranges])
+        feature, slip, e_next = h.feature.numpy(), h.slip.numpy(), h.e_next.numpy()
+        v0 = int(h.v_start.numpy()[slot])
+        entries = list(range(v0, v0 + int(h.v_count.numpy()[slot])))
+        e = int(h.e_head.numpy()[slot])
+        while e >= 0:
+            entries.append(e)
+            e = int(e_next[e - h.v_cap])
+        feat, slips = feature[entries], slip[entries]
         order = np.argsort(feat)
         return feat[order], slips[order]
 
@@ -329,10 +336,11 @@ class CollisionPipeline:
         n, M = self.model.n_bodies, self.M
         cap = self.hist[0].slot.shape[0]
         items = self.edge_work.slot.shape[0]
-        # two pair lists, two history buffers (per slot 4 ints + stiffness; per entry slot, feature,
-        # slip, hint; per vertex-family entry its screened index), the carry scratch, the two slot lists,
-        # the edge-pair work lists (per item slot and edge; per crossing entry its item, edge and,
-        # when it passes, its pair slot, place and feature; per slot B's candidate bits and the tally),
-        # the bonds' slots, the reference poses and bounds of the motion check
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 24 + cap * 36 + self.hist[0].v_cap * 4)
-                   + n * M * 24 + 2 * n * M * 4 + items * 28 + n * M * 12 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+        # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
+        # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
+        # and previous entries), the carry scratch, the two slot lists, the edge-pair work lists
+        # (per item slot and edge; per crossing entry its item and edge; per slot B's candidate
+        # bits), the bonds' slots, the reference poses and bounds of the motion check
+        v_cap = self.hist[0].v_cap
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 8)
+                   + n * M * 20 + 2 * n * M * 4 + items * 16 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

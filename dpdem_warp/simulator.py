@@ -209,7 +209,7 @@ class Simulator:
         for name in ("count", "other", "bond"):
             out[f"contact/pairs/{name}"] = getattr(c.pairs, name)
         for side, h in enumerate(c.hist):
-            for name in ("v_start", "v_count", "e_start", "e_count", "stiff", "slot", "feature", "slip", "hint", "used"):
+            for name in ("v_start", "v_count", "e_head", "e_next", "stiff", "slot", "feature", "slip", "hint", "used"):
                 out[f"contact/history{side}/{name}"] = getattr(h, name)
         for name in ("x_pairs", "q_pairs", "x_list", "q_list", "margin"):
             out[f"contact/motion/{name}"] = getattr(c.motion, name)

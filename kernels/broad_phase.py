@@ -182,8 +182,7 @@ def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carrie
     i = s / M
     carried.v_start[s] = 0
     carried.v_count[s] = 0
-    carried.e_start[s] = 0
-    carried.e_count[s] = 0
+    carried.e_head[s] = -1
     carried.stiff[s] = F0
     if s - i * M >= new_pairs.count[i]:
         return
@@ -193,8 +192,7 @@ def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carrie
         if old_pairs.other[o] == j:
             carried.v_start[s] = old.v_start[o]
             carried.v_count[s] = old.v_count[o]
-            carried.e_start[s] = old.e_start[o]
-            carried.e_count[s] = old.e_count[o]
+            carried.e_head[s] = old.e_head[o]
             carried.stiff[s] = old.stiff[o]
 
 

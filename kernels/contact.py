@@ -93,15 +93,17 @@ class History:
     """One side of the double-buffered sub-contact list, which is also the tangential history.
 
     Every pair left by the cull lists its candidate features (those that may touch) in one pool:
-    vertex sub-contacts in entries [0, v_cap), edge pairs in [v_cap, size); a pair's entries of one
-    family are contiguous. The vertex family is listed when the list is made and then held by both
-    sides; the edge family is written every step. The force pass writes each entry's spring δ_s
-    (zero where the candidate did not touch); the next step finds it by (slot, feature)."""
+    vertex sub-contacts in entries [0, v_cap), edge pairs in [v_cap, size). The vertex family is
+    listed when the list is made and then held by both sides, a pair's entries contiguous; the edge
+    family is written every step, in the order the edge pairs pass their tests, each pair's entries
+    linked in a list (e_head, e_next). The force pass writes each entry's spring δ_s (zero where
+    the candidate did not touch); the next step finds it by (slot, feature)."""
 
     v_start: wp.array(dtype=wp.int32)  # per pair slot: first vertex-family entry
     v_count: wp.array(dtype=wp.int32)  # per pair slot: its number of vertex-family entries
-    e_start: wp.array(dtype=wp.int32)  # per pair slot: first edge-family entry
-    e_count: wp.array(dtype=wp.int32)
+    e_head: wp.array(dtype=wp.int32)  # per pair slot: an edge-family entry of the pair, -1 if none
+    e_next: wp.array(dtype=wp.int32)  # per edge entry (index - v_cap): the pair's next one, -1 at the end
+    e_prev: wp.array(dtype=wp.int32)  # per edge entry (index - v_cap): last step's entry of its feature, -1
     stiff: wp.array(dtype=wp.float64)  # per pair slot: sum of w k_n over its touching sub-contacts [N/m^1.5]
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
@@ -464,22 +466,31 @@ def spring_energy(law: ContactLaw, mp: int, g: SubGeometry, slip: wp.vec3d) -> w
 
 @wp.func
 def previous_entry(hist_in: History, hist_out: History, e: int) -> int:
-    """Entry of last step's list (hist_in) with entry e's pair slot and feature, -1 if it was not
-    listed: looked up first at index e (the same entry, in both sides of a kept vertex list), then
-    among the slot's entries of e's family. It holds the spring δ_s and the feature hint."""
+    """Vertex-family entry of last step's list (hist_in) with entry e's pair slot and feature, -1
+    if it was not listed: looked up first at index e (the same entry, in both sides of a kept
+    list), then among the slot's vertex entries. It holds the spring δ_s and the feature hint."""
     slot = hist_out.slot[e]
     feature = hist_out.feature[e]
     start = hist_in.v_start[slot]
     count = hist_in.v_count[slot]
-    if e >= hist_out.v_cap:
-        start = hist_in.e_start[slot]
-        count = hist_in.e_count[slot]
     if e >= start and e < start + count:
         if hist_in.feature[e] == feature:
             return e
     for m in range(count):
         if hist_in.feature[start + m] == feature:
             return start + m
+    return -1
+
+
+@wp.func
+def previous_edge_entry(hist_in: History, slot: int, feature: int) -> int:
+    """Edge-family entry of last step's list (hist_in) with this pair slot and feature, -1 if
+    none: a walk along the pair's list (a pair has a few edge entries)."""
+    e = hist_in.e_head[slot]
+    while e >= 0:
+        if hist_in.feature[e] == feature:
+            return e
+        e = hist_in.e_next[e - hist_in.v_cap]
     return -1
 
 
@@ -596,7 +607,10 @@ def entry_force_kernel(vertex: bool):
             if wp.static(vertex):
                 e = hist_out.screened[j]
             p = entry_pose(bodies, pairs, hist_out, e)
-            prev = previous_entry(hist_in, hist_out, e)
+            if wp.static(vertex):
+                prev = previous_entry(hist_in, hist_out, e)
+            else:
+                prev = hist_out.e_prev[e - hist_out.v_cap]  # found by the planes pass
             hint = NO_HINT
             if prev >= 0:
                 hint = hist_in.hint[prev]
@@ -620,19 +634,23 @@ def pair_diagnostics(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs
                      slot: int, diag: Diagnostics):
     p = pair_pose(bodies, pairs, slot)
     mp = material_pair(bodies, law, p)
-    nv = hist.v_count[slot]
     count = int(0)
     depth = F0
     normal = wp.vec3d(F0, F0, F0)
     energy = F0
-    for m in range(nv + hist.e_count[slot]):
-        e = hist.v_start[slot] + m
-        if m >= nv:
-            e = hist.e_start[slot] + m - nv
-        g = feature_of_pose(geom, p, hist.feature[e], law.blend)
+    m = int(0)
+    e = hist.e_head[slot]  # its vertex entries, then its edge list
+    while m < hist.v_count[slot] or e >= 0:
+        k = hist.v_start[slot] + m
+        if m < hist.v_count[slot]:
+            m += 1
+        else:
+            k = e
+            e = hist.e_next[e - hist.v_cap]
+        g = feature_of_pose(geom, p, hist.feature[k], law.blend)
         if g.valid == 1:
             count += 1
-            energy += elastic_energy(law, mp, g) + spring_energy(law, mp, g, hist.slip[e])
+            energy += elastic_energy(law, mp, g) + spring_energy(law, mp, g, hist.slip[k])
             if g.delta > depth:
                 depth = g.delta
                 normal = g.n

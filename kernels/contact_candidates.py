@@ -6,27 +6,29 @@ whose two ends share an outside plane of A, edges out of the other body's boundi
 pairs whose closest points are not interior to both edges (edge_vs_edge) or lie outside face
 planes as planes_allow states: the exact pre-tests of contact.edge_sub_contact.
 
-Five launches, so that no thread loops over all edge pairs of a pair (on a GPU the pair-per-thread
-loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex candidates,
-candidate edges of both bodies, one work item per candidate edge of A), count_edge_pairs (thread
-per item: edge_vs_edge against its candidate edges of B; the crossing pairs queued),
-planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates: planes_allow, and for a pass
-its place among its pair's passes from the pair's running tally), reserve_edge_pairs (thread per
-pair: the range in the pool from the tally, which it zeroes for the next step, and the pair's
-stiffness sum zeroed) and write_edge_pairs (thread per passing pair). A pair's entries of one
-family stay contiguous, in no particular order (contact.previous_entry searches them).
+Three launches, so that no thread loops over all edge pairs of a pair (on a GPU the
+pair-per-thread loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex
+candidates, candidate edges of both bodies, one work item per candidate edge of A),
+count_edge_pairs (thread per item: edge_vs_edge against its candidate edges of B; the crossing
+pairs queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates:
+planes_allow; a pass takes the next entry of the pool's edge family, is linked into its pair's
+list there and finds its spring of last step along the pair's list of last step). A pair's vertex
+entries are contiguous; its edge entries are a list (contact.History.e_head, e_next), so that no
+pass over the pairs has to place them: before, the planes pass tallied each pair's passes, a
+reserve pass gave each pair a range from its tally and a write pass put the passes there.
 
 list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
 distance tests widened by the pair's list margin; keep_vertex_list then copies the vertex family to the
-other side of the history buffer. Every step runs the four edge-pair passes on the kept items
+other side of the history buffer. Every step runs the two edge-pair passes on the kept items
 (the edge-pair tests are not distance tests, so they are not widened) and screen_vertex_entries,
-which passes on the listed vertex sub-contacts within the gap of every face plane."""
+which passes on the listed vertex sub-contacts within the gap of every face plane (and zeroes the
+pairs' stiffness sums for both force kernels)."""
 import warp as wp
 
 from .accumulate import add_count
 from .broad_phase import pair_margin
 from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
-                      pair_pose, vertex_point, vertex_side)
+                      pair_pose, previous_edge_entry, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
@@ -104,19 +106,14 @@ class EdgeWork:
     """Work lists of the edge-pair tests: one item per (pair, candidate edge of A), so that the
     edge_vs_edge tests of a pair are spread over threads, and one entry per crossing (item, edge
     of B), so that the planes tests are too. Per pair slot, near_b holds the candidate edges of
-    B (bits, edges < EDGE_BITS) and tally the edge pairs that passed so far this step."""
+    B (bits, edges < EDGE_BITS)."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
     near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
-    tally: wp.array(dtype=wp.int32)  # per pair slot: edge pairs passed so far this step (the planes
-    # pass adds, the reserve pass reads it and zeroes it, so it is zero outside those two passes)
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     crossing: SlotList  # per crossing pair: its item (`slot` holds item indices; n zeroed before the count)
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
-    passing: SlotList  # the crossing pairs that passed the planes test (`slot`: their pair slots)
-    place: wp.array(dtype=wp.int32)  # per passing pair: its entry within the pair's edge range
-    feature: wp.array(dtype=wp.int32)  # per passing pair: its feature index k (contact.History)
 
 
 @wp.func
@@ -267,7 +264,8 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
     the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
     emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
-    empties this step's edge family, which the reserve pass fills.
+    empties this step's edge family and each item's thread its pair's edge list (hist.e_head),
+    which the planes pass fills.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
@@ -283,10 +281,11 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
-    if i == 0:  # its adds are in a later launch (reserve_edge_pairs)
+    if i == 0:  # its adds are in a later launch (planes_edge_pairs)
         hist.used[1] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
+        hist.e_head[it.slot] = -1  # the pair's items all write it (a slot without items keeps -1)
         neb = geom.edge_count[it.p.sb]
         bits = crossing_bits(geom, it, work.near_b[it.slot])
         n = set_bits(bits)
@@ -314,40 +313,32 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 
 
 @wp.kernel
-def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, workers: int):
-    """Crossing pairs of the count: planes_allow; a pair that passes takes its place in its pair
-    slot's range from the slot's tally and is queued (work.passing, emptied before the count) for
-    the write pass. The places follow the crossing queue, so on the CPU a pair's entries come in
-    item order, then B's edge order."""
+def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
+                      hist_out: History, errors: wp.array(dtype=wp.int32), workers: int):
+    """Crossing pairs of the count: planes_allow; a pair that passes takes the next entry of this
+    step's edge family (hist_out.used[1], zeroed by the count), is pushed on its pair's list there
+    (atomic exchange of e_head) and finds last step's entry of its feature (previous_edge_entry,
+    for the force kernel's spring and hint). Entries past the family's capacity are flagged
+    (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order (items, then B's edge)."""
     j = wp.tid()
+    cap = hist_out.slot.shape[0] - hist_out.v_cap
     while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
         i = work.crossing.slot[j]
         eb = work.cross_edge[j]
         it = edge_item(geom, bodies, pairs, work, i)
         allowed = planes_allow(geom, it, b_edge_hit(geom, it, eb))
-        one = wp.where(allowed, 1, 0)
-        place = add_count(work.tally, it.slot, one)  # every thread: the warp adds once per pair
-        q = add_count(work.passing.n, 0, one)
+        q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
         if allowed:
-            work.passing.slot[q] = it.slot
-            work.place[q] = place
-            work.feature[q] = (geom.vert_count[it.p.sa] + geom.vert_count[it.p.sb]
-                               + work.edge[i] * geom.edge_count[it.p.sb] + eb)
+            if q < cap:
+                k = geom.vert_count[it.p.sa] + geom.vert_count[it.p.sb] + work.edge[i] * geom.edge_count[it.p.sb] + eb
+                e = hist_out.v_cap + q
+                hist_out.slot[e] = it.slot
+                hist_out.feature[e] = k
+                hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, it.slot, e)
+                hist_out.e_prev[q] = previous_edge_entry(hist_in, it.slot, k)
+            else:
+                wp.atomic_or(errors, ERR_POOL_OVERFLOW, 2)
         j += workers
-
-
-@wp.kernel
-def write_edge_pairs(work: EdgeWork, hist: History, workers: int):
-    """Edge pairs that passed both tests: each into its place in its pair's range (up to the
-    range's end, which the reserve pass cut on overflow). The planes pass queued the pair slot,
-    place and feature of each, so this pass reads them side by side rather than following the
-    queue back to the item and the bodies' shapes (H100, 1e6 pour: 0.57 -> 0.41 ms)."""
-    q = wp.tid()
-    while q < work.passing.n[0]:
-        slot = work.passing.slot[q]
-        if work.place[q] < hist.e_count[slot]:
-            write_entry(hist, hist.e_start[slot] + work.place[q], slot, work.feature[q])
-        q += workers
 
 
 @wp.kernel
@@ -364,30 +355,9 @@ def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touc
         i += workers
 
 
-@wp.func
-def reserve_pair(hist: History, work: EdgeWork, slot: int, errors: wp.array(dtype=wp.int32)):
-    """One kept pair after the count: its edge-pair range in the pool (flagged and cut on
-    overflow), its tally zeroed for the next step's count and its stiffness sum for this step's
-    force passes."""
-    r = reserve(hist, 1, work.tally[slot], hist.slot.shape[0] - hist.v_cap, errors)
-    work.tally[slot] = 0
-    hist.e_start[slot] = hist.v_cap + r[0]
-    hist.e_count[slot] = r[1]
-    hist.stiff[slot] = F0
-
-
 @wp.kernel
-def reserve_edge_pairs(touching: SlotList, hist: History, work: EdgeWork, errors: wp.array(dtype=wp.int32),
-                       workers: int):
-    """Pairs kept by the cull, every step after the edge-pair count (reserve_pair)."""
-    i = wp.tid()
-    while i < touching.n[0]:
-        reserve_pair(hist, work, touching.slot[i], errors)
-        i += workers
-
-
-@wp.kernel
-def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, hist: History, workers: int):
+def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist: History,
+                          workers: int):
     """Every step: the vertex-family entries whose vertex is within the gap of the other body's
     bounding reach and of every one of its face planes (the first exits of
     contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
@@ -395,7 +365,13 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     dense pile's list, half of a bonded sheet's), so its GPU warps carry few threads that exit at
     once. The queue places come from add_count: one atomic per warp, not per kept entry, and the
     queue keeps each warp's entries in list order, which the force kernel then reads (H100, 1e6
-    pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2] is zeroed before."""
+    pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2] is zeroed before.
+    Also zeroes the stiffness sums of the pairs kept by the cull, which both force kernels add
+    to, so that they wait for this launch alone (CollisionPipeline.contact)."""
+    i = wp.tid()
+    while i < touching.n[0]:
+        hist.stiff[touching.slot[i]] = F0
+        i += workers
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
@@ -430,5 +406,5 @@ def keep_vertex_list(listed: SlotList, src: History, dst: History, lists_made: w
         s = listed.slot[k]
         dst.v_start[s] = src.v_start[s]
         dst.v_count[s] = src.v_count[s]
-        dst.e_count[s] = src.e_count[s]  # zero for a slot the cull dropped: no stale edge range
+        dst.e_head[s] = -1  # no stale edge list for a slot that lost its items (the count empties the rest)
         k += workers

@@ -19,7 +19,7 @@ wp.set_module_options({"enable_backward": False})
 def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
               hist_out: History, touching: SlotList):
     hist_out.v_count[slot] = 0
-    hist_out.e_count[slot] = 0
+    hist_out.e_head[slot] = -1
     hist_out.stiff[slot] = F0
     a = slot / pairs.max_per_body
     b = pairs.other[slot]

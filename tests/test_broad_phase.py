@@ -299,10 +299,10 @@ def test_tangential_history_survives_rebuild():
             assert slot_of(sim, block, helper) >= 0 and new_slot != slot, "the rebuild did not move the pair's slot"
             h = sim.collision.hist[sim.collision.parity]
             if case == "history dropped":
-                for counts in (h.v_count, h.e_count):
-                    cnt = counts.numpy().copy()
-                    cnt[new_slot] = 0
-                    counts.assign(cnt)
+                for entries, none in ((h.v_count, 0), (h.e_head, -1)):
+                    cnt = entries.numpy().copy()
+                    cnt[new_slot] = none
+                    entries.assign(cnt)
             else:
                 k2, s2 = sim.collision.slot_history(new_slot)
                 np.testing.assert_array_equal(k2, keys)

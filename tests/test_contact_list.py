@@ -216,7 +216,16 @@ def test_captured_blocks_list_as_direct_steps(device):
     assert 0 < lists_graph < 30 and 0 < lists_direct < 30  # lists are made, and kept
     assert np.abs(direct.state.f.numpy()).max() > 1.0  # in contact
     np.testing.assert_allclose(graph.state.x.numpy(), direct.state.x.numpy(), rtol=0, atol=1e-12)
-    for sim, _ in out:  # the pairs' edge-pair tallies are back to zero after every step (so a
-        c = sim.collision  # checkpoint leaves them out), though the last step tallied edge pairs
-        assert c.hist[c.parity].used.numpy()[1] > 0
-        assert not c.edge_work.tally.numpy().any()
+    for sim, _ in out:  # in both schedules the last pass's edge entries are each on their pair's
+        c = sim.collision  # list exactly once, and the lists hold nothing else
+        h = c.hist[c.parity]
+        n_edge = int(h.used.numpy()[1])
+        head, nxt, owner = h.e_head.numpy(), h.e_next.numpy(), h.slot.numpy()
+        walked = []
+        for slot in np.flatnonzero(head >= 0):
+            e = int(head[slot])
+            while e >= 0:
+                assert owner[e] == slot
+                walked.append(e)
+                e = int(nxt[e - h.v_cap])
+        assert n_edge > 0 and sorted(walked) == list(range(h.v_cap, h.v_cap + n_edge))
