@@ -12,8 +12,8 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, count_edge_pairs, keep_vertex_list, list_sub_contacts,
-                                         planes_edge_pairs, screen_vertex_entries)
+from .kernels.contact_candidates import (EdgeWork, ListFlags, count_edge_pairs, keep_vertex_list, list_or_keep,
+                                         list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -145,6 +145,10 @@ class CollisionPipeline:
         self.motion.margin = wp.full(n, self.list_margin, dtype=wp.float64, device=dev)
         self.list_due = wp.ones(1, dtype=wp.int32, device=dev)  # make the sub-contact list this step
         self.lists_made = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.flags = ListFlags()
+        self.flags.list_due, self.flags.lists_made = self.list_due, self.lists_made
+        self.flags.keep_due = wp.zeros(1, dtype=wp.int32, device=dev)  # copy last step's list into this step's side
+        self.flags.either = wp.zeros(1, dtype=wp.int32, device=dev)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
         self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
@@ -260,15 +264,21 @@ class CollisionPipeline:
         pairs = self.model.n_bodies * self.M
         self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, margins, h_out, self.touching])
         self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, margins, h_out,
-                                               self.edge_work, self.errors])
+                                               self.edge_work, self.errors, self.flags])
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)
 
     def _keep_list(self) -> None:
-        """After the step that made the list: its vertex family into the other side, flag down."""
+        """First in the step after the one that made the list: its vertex family and ranges into
+        this step's side (keep_vertex_list lowers the flag)."""
         self._launch(keep_vertex_list, max(self.hist[0].v_cap, self.model.n_bodies * self.M),
-                     [self.listed, self.hist[1 - self.parity], self.hist[self.parity], self.lists_made])
-        self.list_due.zero_()
+                     [self.listed, self.hist[self.parity], self.hist[1 - self.parity], self.flags])
+
+    def _keep_and_list(self, bodies) -> None:
+        """The body of a step's list conditional: the keep of the last step's list, then the
+        listing, each when flagged."""
+        wp.capture_if(self.flags.keep_due, on_true=self._keep_list)
+        wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
@@ -277,13 +287,17 @@ class CollisionPipeline:
         `vertex_stream`, the vertex family (screen, then forces) runs beside the edge family
         (count, planes, forces); the edge forces wait for the screen, which zeroes the pairs'
         stiffness sums, and the two join before the step goes on.
-        Two conditional nodes rather than one if-else holding the whole pass in each branch: on
-        the H100 an if-else node cost 12.5 µs against 5.0 for an if whose flag is down
-        (benchmarks/graph_nodes.py, docs/model-notes.md)."""
+        The listing and the keep of a list (its vertex family copied into the other side) sit in
+        one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
+        does neither pays for one node whose flag is down (5.0 µs on the H100,
+        benchmarks/graph_nodes.py) and a one-thread kernel (1.3 µs), where the keep in a
+        conditional node of its own after the pass cost a second 5.0 µs. An if-else node holding
+        the whole pass in each branch cost 12.5 µs (docs/model-notes.md)."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
+        wp.launch(list_or_keep, 1, [self.flags], device=self.model.device)
+        wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         items = work.slot.shape[0]
         launch = self._launch
@@ -308,7 +322,6 @@ class CollisionPipeline:
             for a in (self.diag.count, self.diag.depth, self.diag.normal, self.diag.energy):
                 a.zero_()
             launch(contact_diagnostics, pairs, [geom, bodies, law, self.pairs, self.touching, h_out, self.diag])
-        wp.capture_if(self.list_due, on_true=self._keep_list)
         self.parity = 1 - self.parity
 
     @property

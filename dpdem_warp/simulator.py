@@ -215,6 +215,7 @@ class Simulator:
             out[f"contact/motion/{name}"] = getattr(c.motion, name)
         # the sub-contact list in force (made at an earlier step, kept until the motion check flags)
         out["contact/list_due"] = c.list_due
+        out["contact/keep_due"] = c.flags.keep_due
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
         for name in ("slot", "edge", "near_b", "n"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)

@@ -116,6 +116,19 @@ class EdgeWork:
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
 
 
+@wp.struct
+class ListFlags:
+    """Device flags of the sub-contact list (collision.CollisionPipeline.contact): `list_due`
+    makes the list this step (raised by the motion check, a rebuild or a bond's hand-over),
+    `keep_due` copies last step's list into this step's side first (raised by the listing), and
+    `either` is their or, the one conditional node of a step that does neither."""
+
+    list_due: wp.array(dtype=wp.int32)  # [1]
+    keep_due: wp.array(dtype=wp.int32)  # [1]
+    either: wp.array(dtype=wp.int32)  # [1]
+    lists_made: wp.array(dtype=wp.int32)  # [1] listings so far
+
+
 @wp.func
 def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, reach_b: wp.float64) -> bool:
     """Edge ea of A is a candidate: its bit, or the reach test beyond EDGE_BITS."""
@@ -344,12 +357,16 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
 @wp.kernel
 def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList,
                       margins: wp.array(dtype=wp.float64), hist: History, work: EdgeWork,
-                      errors: wp.array(dtype=wp.int32), workers: int):
+                      errors: wp.array(dtype=wp.int32), flags: ListFlags, workers: int):
     """Pairs kept by the cull (workers: as contact.vertex_contact_forces): vertex candidates into
     this step's list (hist.used zeroed before), candidate edges into the edge-pair work list
     (work.n zeroed before); entries or items that do not fit are dropped and flagged
-    (ERR_POOL_OVERFLOW)."""
+    (ERR_POOL_OVERFLOW). Thread 0 lowers the listing's flag, raises the keep's and counts it."""
     i = wp.tid()
+    if i == 0:
+        flags.list_due[0] = 0
+        flags.keep_due[0] = 1
+        flags.lists_made[0] = flags.lists_made[0] + 1
     while i < touching.n[0]:
         list_pair(geom, bodies, pairs, touching.slot[i], margins, hist, work, errors)
         i += workers
@@ -387,15 +404,21 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.kernel
-def keep_vertex_list(listed: SlotList, src: History, dst: History, lists_made: wp.array(dtype=wp.int32),
-                     workers: int):
-    """After the step that made the sub-contact list (into src): its vertex family and the
-    per-slot ranges of every listed slot copied into the other side of the double buffer (dst),
-    so that both sides hold the same vertex list until the next listing; counts the listings."""
+def list_or_keep(flags: ListFlags):
+    """Single thread, first in a contact pass: either = list_due or keep_due."""
+    flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
+
+
+@wp.kernel
+def keep_vertex_list(listed: SlotList, src: History, dst: History, flags: ListFlags, workers: int):
+    """At the start of the step after the one that made the sub-contact list (into src, this
+    step's hist_in): its vertex family and the per-slot ranges of every listed slot copied into
+    this step's side (dst), so that both sides hold the same vertex list until the next listing;
+    lowers the keep's flag."""
     i = wp.tid()
     if i == 0:
         dst.used[0] = src.used[0]
-        lists_made[0] = lists_made[0] + 1
+        flags.keep_due[0] = 0
     j = i
     while j < wp.min(src.used[0], src.v_cap):
         dst.slot[j] = src.slot[j]
