@@ -16,8 +16,9 @@ edge_contact_forces) and adds its force and torque to both bodies with atomics. 
 pair's features over threads keeps the threads of a GPU warp on the same short path instead of
 one thread looping over every feature of its pair. The list doubles as the tangential history:
 each entry keeps its spring δ_s and the closest feature its search found, and the next step looks
-both up by feature in the previous step's list (``hist_in``, previous_entry); the feature is tried
-first, as a hint (narrow_phase.hinted_hit).
+both up by feature in the previous step's list (``hist_in``: previous_entry for a vertex,
+previous_edge_entry along the pair's list for an edge pair); the feature is tried first, as a
+hint (narrow_phase.hinted_hit).
 """
 import warp as wp
 
@@ -585,8 +586,8 @@ def entry_force_kernel(vertex: bool):
     """The force kernel of one family of listed sub-contacts: vertex sub-contacts (the screened
     entries below v_cap) or edge pairs (the rest), `workers` threads each taking every workers-th
     entry: a fixed launch whatever the count (capturable; on a GPU one wave, launching.wave; one
-    thread on the CPU). Only that family's path is compiled in (ptxas sm_90: vertex 162
-    registers, edge 236). No register cap: with the feature hint, the H100 (1e5-body settled
+    thread on the CPU). Only that family's path is compiled in (ptxas sm_90: vertex 160
+    registers, edge 238). No register cap: with the feature hint, the H100 (1e5-body settled
     pile, e49af4e, 154 registers then) ran the vertex kernel in 0.661 ms uncapped against 0.690 at
     128 (its cap from 7cbc1e5 on, when it measured faster), 0.828 at 80 and 0.915 at 64; the edge
     kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80

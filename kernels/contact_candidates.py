@@ -290,7 +290,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     0.57 (benchmarks/results/h100_session12.json). Not profiled; the likely cause is that the
     warp's lanes reached that add_count apart, so it added per lane (more atomics on one counter)
     and queued the warp's crossings among other warps' (scattered reads in the later passes).
-    Capped at 64 registers (ptxas sm_90: 84/120 B of spills): with the planes loop, on the H100,
+    Capped at 64 registers (ptxas sm_90: 68/92 B of spills): with the planes loop, on the H100,
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
