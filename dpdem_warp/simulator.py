@@ -83,7 +83,7 @@ class Simulator:
             # device flagged it (interval elapsed or a body moved > skin/2), runs between blocks
             self.block_steps = max(2, 2 * (min(self.block_steps, self.collision.interval) // 2))
         self._graph = None
-        self._graph_rebuild = None
+        self._graph_rebuild = {}  # per history parity (the side the rebuild carries): its captured graph or None
         self._rebuild_pending = False
         self._block_report = wp.zeros(2, dtype=wp.int32, device=self.device)  # rebuild flag, step counter
         self.collision.rebuild(state, self.bodies)
@@ -132,12 +132,6 @@ class Simulator:
     def _run_block(self) -> None:
         if self.use_graph:
             if self._graph is None:
-                try:
-                    with wp.ScopedCapture(device=self.device) as cap:
-                        self.collision.rebuild(self.state, self.bodies)
-                    self._graph_rebuild = cap.graph
-                except RuntimeError:  # not capturable on this driver: launch the rebuild directly
-                    self._graph_rebuild = None
                 parity = self.collision.parity
                 try:
                     self._graph = self._capture_block(gated=True)
@@ -177,9 +171,21 @@ class Simulator:
         return cap.graph
 
     def _rebuild_now(self) -> None:
-        """The pair-list rebuild between captured blocks (its own graph where it captures)."""
-        if self._graph_rebuild is not None:
-            wp.capture_launch(self._graph_rebuild)
+        """The pair-list rebuild between captured blocks, in a graph of its own where it captures.
+        The rebuild carries the history side the last step wrote, which depends on the parity, so
+        there is a graph per parity: a block stopped at the skin trigger after an odd number of
+        steps rebuilds with the other one (one graph for both carried the wrong side there, and
+        the tangential history of every pair was looked up in the wrong slots for a step)."""
+        parity = self.collision.parity
+        if parity not in self._graph_rebuild:
+            try:
+                with wp.ScopedCapture(device=self.device) as cap:
+                    self.collision.rebuild(self.state, self.bodies)
+                self._graph_rebuild[parity] = cap.graph
+            except RuntimeError:  # not capturable on this driver: launch the rebuild directly
+                self._graph_rebuild[parity] = None
+        if self._graph_rebuild[parity] is not None:
+            wp.capture_launch(self._graph_rebuild[parity])
         else:
             self.collision.rebuild(self.state, self.bodies)
         self.collision.n_rebuilds += 1

@@ -193,16 +193,65 @@ def test_list_margin_is_checked():
         falling_pour("cpu", list_steps=-1)
 
 
-def test_captured_blocks_list_as_direct_steps(device):
+@pytest.fixture(scope="module")
+def landed_pour():
+    """The falling pour 0.25 s in (the lower layers landed, the upper ones falling onto them), per
+    device: (checkpoint arrays, scalars) to restore into fresh simulators."""
+    cache = {}
+
+    def get(device):
+        if device not in cache:
+            land = falling_pour(device, list_margin=3e-3)
+            land.run(int(0.25 / land.dt))
+            cache[device] = ({k: a.numpy().copy() for k, a in land.checkpoint_arrays().items()},
+                             land.checkpoint_scalars())
+        return cache[device]
+
+    return get
+
+
+def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, landed_pour):
+    """With a 2 mm skin the landed pour passes the skin trigger within most captured blocks of 20
+    steps: each such block stops there, the host rebuilds the pair list (its own captured graph)
+    and launches the block's rest. The rebuild carries the history side that the last step wrote,
+    so a block stopped after an odd number of steps needs the rebuild graph of the other parity;
+    with one graph for both (before the sixteenth session) the pairs' springs were read from the
+    wrong side at each such rebuild (this test failed then; 200 such steps ended 5.9e-5 m away from
+    direct launches). Now they end where the direct steps end: on the CPU bit for bit, on CUDA to
+    1e-12 m (the atomics' order differs)."""
+    arrays, scalars = landed_pour(device)
+    out, parities = [], []
+    for use_graph in (True, False):
+        sim = falling_pour(device, list_margin=3e-3, block_steps=20, skin=2e-3, rebuild_interval=1000)
+        sim.use_graph = use_graph
+        sim.restore(arrays, scalars)
+        rebuild = sim._rebuild_now
+
+        def recorded(sim=sim, rebuild=rebuild):
+            parities.append(sim.collision.parity)
+            rebuild()
+
+        sim._rebuild_now = recorded
+        sim.run(60)
+        out.append(sim)
+    graph, direct = out
+    # the captured run rebuilt between blocks at the other parity than its first block's (an odd stop)
+    assert 1 - scalars["parity"] in parities
+    for k in ("x", "q", "v", "w"):
+        a, b = getattr(direct.state, k).numpy(), getattr(graph.state, k).numpy()
+        if device == "cpu":
+            assert np.array_equal(a, b), k
+        else:
+            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+
+
+def test_captured_blocks_list_as_direct_steps(device, landed_pour):
     """The listing sits in a conditional node of the captured block (CPU graphs here, CUDA graphs
     on a GPU): from one landed state, three captured blocks of 20 steps end where 60 directly
     launched steps end. The two schedules may make a list a step apart (an interval rebuild waits
     for the block's end), which changes nothing but the order of sums: positions agree to 1e-12 m
     (round-off of ~1e-16 relative on ~1 m, grown over 60 steps of a contact network)."""
-    land = falling_pour(device, list_margin=3e-3)
-    land.run(int(0.25 / land.dt))
-    arrays = {k: a.numpy().copy() for k, a in land.checkpoint_arrays().items()}
-    scalars = land.checkpoint_scalars()
+    arrays, scalars = landed_pour(device)
     out = []
     for use_graph in (True, False):
         sim = falling_pour(device, list_margin=3e-3, block_steps=20)
