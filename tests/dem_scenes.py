@@ -299,3 +299,14 @@ def mixed_kinds() -> list:
     """A 10 cm cube, a hexagonal prism and a random hull of 10 points (the pour tests' grains)."""
     return [shapes.box((0.1, 0.1, 0.1), 0.01), shapes.regular_prism(6, 0.06, 0.08, 0.01),
             shapes.convex_hull(np.random.default_rng(3).normal(0, 0.03, (10, 3)), 0.006)]
+
+
+def assert_same_motion(a, b, device: str) -> None:
+    """Two simulators ended in the same state (x, q, v, w): on the CPU bit for bit (same sums in the
+    same order), on CUDA to 1e-12 (the atomics' order differs between runs)."""
+    for k in ("x", "q", "v", "w"):
+        sa, sb = getattr(a.state, k).numpy(), getattr(b.state, k).numpy()
+        if device == "cpu":
+            assert np.array_equal(sa, sb), k
+        else:
+            np.testing.assert_allclose(sa, sb, rtol=0, atol=1e-12, err_msg=k)

@@ -22,7 +22,7 @@ from dpdem_warp.materials import Material
 from dpdem_warp.simulator import SimulationError, Simulator
 
 sys.path.insert(0, os.path.dirname(__file__))
-from dem_scenes import RADIUS, effective_modulus, material  # noqa: E402
+from dem_scenes import RADIUS, assert_same_motion, effective_modulus, material  # noqa: E402
 
 
 def pair_set(sim) -> set:
@@ -212,12 +212,7 @@ def test_captured_block_rebuilds_at_the_skin_trigger(device):
     assert captured.steps_done == direct.steps_done == 200
     v = direct.state.v.numpy()
     assert v[0, 0] < -2.0 and v[1, 0] > 2.0  # they bounced
-    for k in ("x", "q", "v", "w"):
-        a, b = getattr(direct.state, k).numpy(), getattr(captured.state, k).numpy()
-        if device == "cpu":
-            assert np.array_equal(a, b), k
-        else:
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    assert_same_motion(direct, captured, device)
     assert captured.collision.n_rebuilds == 1
 
 

@@ -17,7 +17,7 @@ from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
 sys.path.insert(0, os.path.dirname(__file__))
-from dem_scenes import mixed_kinds, open_box  # noqa: E402
+from dem_scenes import assert_same_motion, mixed_kinds, open_box  # noqa: E402
 
 
 def falling_pour(device, **options):
@@ -237,12 +237,7 @@ def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, land
     graph, direct = out
     # the captured run rebuilt between blocks at the other parity than its first block's (an odd stop)
     assert 1 - scalars["parity"] in parities
-    for k in ("x", "q", "v", "w"):
-        a, b = getattr(direct.state, k).numpy(), getattr(graph.state, k).numpy()
-        if device == "cpu":
-            assert np.array_equal(a, b), k
-        else:
-            np.testing.assert_allclose(a, b, rtol=0, atol=1e-12)
+    assert_same_motion(direct, graph, device)
 
 
 def test_captured_blocks_list_as_direct_steps(device, landed_pour):
