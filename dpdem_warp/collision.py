@@ -95,6 +95,8 @@ class CollisionPipeline:
         v_cap = max(64, int(vertex_candidates_per_body) * n)
         e_cap = max(64, int(edge_candidates_per_body) * n)
 
+        e_prev = wp.full(e_cap, -1, dtype=wp.int32, device=dev)  # a pass's scratch: one array for both sides
+
         def history(pool: bool = True):
             h = History()
             for name in ("v_start", "v_count"):
@@ -109,7 +111,7 @@ class CollisionPipeline:
             h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
             h.hint = wp.full(size, -1, dtype=wp.int32, device=dev)
             h.e_next = wp.full(e_cap if pool else 1, -1, dtype=wp.int32, device=dev)
-            h.e_prev = wp.full(e_cap if pool else 1, -1, dtype=wp.int32, device=dev)
+            h.e_prev = e_prev
             h.v_cap = v_cap
             return h
 
@@ -351,9 +353,9 @@ class CollisionPipeline:
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
-        # and previous entries), the carry scratch, the two slot lists, the edge-pair work lists
+        # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two slot lists, the edge-pair work lists
         # (per item slot and edge; per crossing entry its item and edge; per slot B's candidate
         # bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 8)
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
                    + n * M * 20 + 2 * n * M * 4 + items * 16 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

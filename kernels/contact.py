@@ -32,6 +32,7 @@ wp.set_module_options({"enable_backward": False})
 
 ERR_PAIR_OVERFLOW = 0
 ERR_POOL_OVERFLOW = 1  # bit 1: vertex family, bit 2: edge family, bit 4: edge-pair work list
+ERR_EDGE_FAMILY_BIT = wp.constant(2)
 ERR_EDGE_WORK_BIT = wp.constant(4)
 ERR_NAN_BODY = 2
 ERR_NAN_STEP = 3
@@ -104,7 +105,9 @@ class History:
     v_count: wp.array(dtype=wp.int32)  # per pair slot: its number of vertex-family entries
     e_head: wp.array(dtype=wp.int32)  # per pair slot: an edge-family entry of the pair, -1 if none
     e_next: wp.array(dtype=wp.int32)  # per edge entry (index - v_cap): the pair's next one, -1 at the end
-    e_prev: wp.array(dtype=wp.int32)  # per edge entry (index - v_cap): last step's entry of its feature, -1
+    # per edge entry of this step (index - v_cap): last step's entry of its feature, -1; written by
+    # the planes pass for the force kernel of the same step, so both sides share one array
+    e_prev: wp.array(dtype=wp.int32)
     stiff: wp.array(dtype=wp.float64)  # per pair slot: sum of w k_n over its touching sub-contacts [N/m^1.5]
     slot: wp.array(dtype=wp.int32)  # per entry: its pair slot
     feature: wp.array(dtype=wp.int32)  # per entry: feature index k (sub_contact)
@@ -630,35 +633,52 @@ vertex_contact_forces = entry_force_kernel(True)
 edge_contact_forces = entry_force_kernel(False)
 
 
+@wp.struct
+class PairSums:
+    """A pair's diagnostics as its entries are summed (Diagnostics, per slot)."""
+
+    count: int
+    depth: wp.float64
+    normal: wp.vec3d
+    energy: wp.float64
+
+
+@wp.func
+def add_entry_sums(geom: ShapeGeometry, law: ContactLaw, p: PairPose, mp: int, hist: History, e: int,
+                   sums: PairSums) -> PairSums:
+    """sums with pool entry e's sub-contact added, if it touches."""
+    out = sums
+    g = feature_of_pose(geom, p, hist.feature[e], law.blend)
+    if g.valid == 1:
+        out.count += 1
+        out.energy += elastic_energy(law, mp, g) + spring_energy(law, mp, g, hist.slip[e])
+        if g.delta > out.depth:
+            out.depth = g.delta
+            out.normal = g.n
+    return out
+
+
 @wp.func
 def pair_diagnostics(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist: History,
                      slot: int, diag: Diagnostics):
+    """A pair's vertex entries (a range), then its edge entries (a list)."""
     p = pair_pose(bodies, pairs, slot)
     mp = material_pair(bodies, law, p)
-    count = int(0)
-    depth = F0
-    normal = wp.vec3d(F0, F0, F0)
-    energy = F0
-    m = int(0)
-    e = hist.e_head[slot]  # its vertex entries, then its edge list
-    while m < hist.v_count[slot] or e >= 0:
-        k = hist.v_start[slot] + m
-        if m < hist.v_count[slot]:
-            m += 1
-        else:
-            k = e
-            e = hist.e_next[e - hist.v_cap]
-        g = feature_of_pose(geom, p, hist.feature[k], law.blend)
-        if g.valid == 1:
-            count += 1
-            energy += elastic_energy(law, mp, g) + spring_energy(law, mp, g, hist.slip[k])
-            if g.delta > depth:
-                depth = g.delta
-                normal = g.n
-    diag.count[slot] = count
-    diag.depth[slot] = depth
-    diag.normal[slot] = normal
-    diag.energy[slot] = energy
+    sums = PairSums()
+    sums.count = 0
+    sums.depth = F0
+    sums.normal = wp.vec3d(F0, F0, F0)
+    sums.energy = F0
+    for m in range(hist.v_count[slot]):
+        sums = add_entry_sums(geom, law, p, mp, hist, hist.v_start[slot] + m, sums)
+    e = hist.e_head[slot]
+    while e >= 0:
+        sums = add_entry_sums(geom, law, p, mp, hist, e, sums)
+        e = hist.e_next[e - hist.v_cap]
+    diag.count[slot] = sums.count
+    diag.depth[slot] = sums.depth
+    diag.normal[slot] = sums.normal
+    diag.energy[slot] = sums.energy
 
 
 @wp.kernel

@@ -27,8 +27,8 @@ import warp as wp
 
 from .accumulate import add_count
 from .broad_phase import pair_margin
-from .contact import (ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose, SlotList, entry_pose,
-                      pair_pose, previous_edge_entry, vertex_point, vertex_side)
+from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
+                      SlotList, entry_pose, pair_pose, previous_edge_entry, vertex_point, vertex_side)
 from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
 
@@ -350,7 +350,7 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
                 hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, it.slot, e)
                 hist_out.e_prev[q] = previous_edge_entry(hist_in, it.slot, k)
             else:
-                wp.atomic_or(errors, ERR_POOL_OVERFLOW, 2)
+                wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
         j += workers
 
 
