@@ -10,8 +10,8 @@ from dpdem_warp.launching import BLOCK, WARPS_PER_SM, wave, wave_shape
 
 
 @pytest.mark.parametrize("registers, shape", [
-    (236, (256, 1)),  # the edge force kernel: 240 × 32 = 7,680 registers a warp, 8 warps fit
-    (162, (128, 3)),  # the vertex force kernel: 12 warps fit, 256-thread blocks hold only 8 of them
+    (238, (256, 1)),  # the edge force kernel: 240 × 32 = 7,680 registers a warp, 8 warps fit
+    (160, (128, 3)),  # the vertex force kernel: 12 warps fit, 256-thread blocks hold only 8 of them
     (128, (256, 2)),  # exactly 16 warps
     (88, (128, 5)),   # 23 warps fit: 256-thread blocks hold 16, 128-thread ones 20
     (64, (256, 4)),   # the capped count kernel: 32 warps
