@@ -252,8 +252,9 @@ class CollisionPipeline:
 
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
-        the cull and the candidate listing with them, into this step's side of the double buffer;
-        the reference poses of the motion check."""
+        the cull and the candidate listing with them, into this step's side of the double buffer,
+        the edge pairs that may cross while the list is kept (count_edge_pairs); the reference
+        poses of the motion check."""
         geom = self.model.geometry
         h_out = self.hist[1 - self.parity]
         h_out.used.zero_()
@@ -267,6 +268,9 @@ class CollisionPipeline:
         self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, margins, h_out, self.touching])
         self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, margins, h_out,
                                                self.edge_work, self.errors, self.flags])
+        work = self.edge_work
+        work.crossing.n.zero_()
+        self._launch(count_edge_pairs, work.slot.shape[0], [geom, bodies, self.pairs, work, self.motion, self.errors])
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)
 
@@ -284,10 +288,10 @@ class CollisionPipeline:
 
     def contact(self, bodies, law) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
-        sub-contact list is made first when flagged; every step tests the listed edge pairs,
-        screens the listed vertex sub-contacts and evaluates those that pass. On a GPU with
-        `vertex_stream`, the vertex family (screen, then forces) runs beside the edge family
-        (count, planes, forces); the edge forces wait for the screen, which zeroes the pairs'
+        sub-contact list is made first when flagged; every step tests the listed crossing edge
+        pairs exactly, screens the listed vertex sub-contacts and evaluates those that pass. On a
+        GPU with `vertex_stream`, the vertex family (screen, then forces) runs beside the edge
+        family (planes, forces); the edge forces wait for the screen, which zeroes the pairs'
         stiffness sums, and the two join before the step goes on.
         The listing and the keep of a list (its vertex family copied into the other side) sit in
         one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
@@ -301,11 +305,10 @@ class CollisionPipeline:
         wp.launch(list_or_keep, 1, [self.flags], device=self.model.device)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
-        items = work.slot.shape[0]
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        work.crossing.n.zero_()  # the queue fills with atomics: emptied before the count, not by a thread of it
+        h_out.used[1:2].zero_()  # this step's edge family fills with atomics (the planes pass)
         forces = [geom, bodies, law, self.pairs, h_in, h_out]
         with self._beside(main, side):
             h_out.used[2:3].zero_()  # the screen's queue
@@ -313,7 +316,6 @@ class CollisionPipeline:
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
-        launch(count_edge_pairs, items, [geom, bodies, self.pairs, work, h_out, self.errors])
         launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work, h_in, h_out, self.errors])
         if side is not None:
             main.wait_event(self.screened)

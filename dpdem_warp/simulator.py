@@ -223,8 +223,10 @@ class Simulator:
         out["contact/list_due"] = c.list_due
         out["contact/keep_due"] = c.flags.keep_due
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
-        for name in ("slot", "edge", "near_b", "n"):
+        for name in ("slot", "edge", "near_b", "n", "cross_edge"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
+        out["contact/edge_work/crossing_slot"] = c.edge_work.crossing.slot
+        out["contact/edge_work/crossing_n"] = c.edge_work.crossing.n
         out["contact/steps_since"] = c.steps_since
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):

@@ -175,8 +175,10 @@ def build_pairs(
 def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carried: History):
     """Thread per new slot: point the pair at its sub-contact list under the old pair list, if any,
     so that tangential history survives rebuilds (the pool entries themselves stay where they are;
-    `carried` holds only the per-slot arrays). Every field of every slot is written, so what a
-    rebuild leaves is a function of the checkpointed state (a restart continues bit for bit)."""
+    `carried` holds only the per-slot arrays; the entries of a carried edge list get the new slot,
+    by which the next step empties the list: contact.edge_contact_forces). Every field of every
+    slot is written, so what a rebuild leaves is a function of the checkpointed state (a restart
+    continues bit for bit)."""
     s = wp.tid()
     M = new_pairs.max_per_body
     i = s / M
@@ -194,6 +196,10 @@ def carry_history(old_pairs: PairList, new_pairs: PairList, old: History, carrie
             carried.v_count[s] = old.v_count[o]
             carried.e_head[s] = old.e_head[o]
             carried.stiff[s] = old.stiff[o]
+            e = old.e_head[o]
+            while e >= 0:
+                old.slot[e] = s
+                e = old.e_next[e - old.v_cap]
 
 
 @wp.func

@@ -103,7 +103,9 @@ class History:
 
     v_start: wp.array(dtype=wp.int32)  # per pair slot: first vertex-family entry
     v_count: wp.array(dtype=wp.int32)  # per pair slot: its number of vertex-family entries
-    e_head: wp.array(dtype=wp.int32)  # per pair slot: an edge-family entry of the pair, -1 if none
+    # per pair slot: an edge-family entry of the pair, -1 if none; every head of the side a step
+    # writes is -1 at its start (the step before empties them: edge_contact_forces)
+    e_head: wp.array(dtype=wp.int32)
     e_next: wp.array(dtype=wp.int32)  # per edge entry (index - v_cap): the pair's next one, -1 at the end
     # per edge entry of this step (index - v_cap): last step's entry of its feature, -1; written by
     # the planes pass for the force kernel of the same step, so both sides share one array
@@ -596,7 +598,9 @@ def entry_force_kernel(vertex: bool):
     kernel in 0.260 uncapped against 0.302 at 128 and 0.457 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json); in 128-thread blocks (12 warps per SM) the
     edge kernel capped at 168 registers was no faster than uncapped in 256-thread blocks (8 warps)
-    (benchmarks/results/h100_session15.json)."""
+    (benchmarks/results/h100_session15.json).
+    The edge kernel also empties last step's edge lists (hist_in's heads), which the next step
+    writes: the planes pass before it was their last reader."""
 
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
@@ -604,6 +608,12 @@ def entry_force_kernel(vertex: bool):
         j = wp.tid()
         n = wp.min(hist_out.used[2], hist_out.v_cap)
         if wp.static(not vertex):
+            # last step's edge lists emptied (the next step's side: every head is empty at a step's
+            # start), by the slots their entries were pushed to (a rebuild's carry rewrites those)
+            k = wp.tid()
+            while k < wp.min(hist_in.used[1], hist_in.slot.shape[0] - hist_in.v_cap):
+                hist_in.e_head[hist_in.slot[hist_in.v_cap + k]] = -1
+                k += workers
             j = hist_out.v_cap + wp.tid()
             n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
         while j < n:

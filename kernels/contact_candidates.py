@@ -9,28 +9,30 @@ planes as planes_allow states: the exact pre-tests of contact.edge_sub_contact.
 Three launches, so that no thread loops over all edge pairs of a pair (on a GPU the
 pair-per-thread loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex
 candidates, candidate edges of both bodies, one work item per candidate edge of A),
-count_edge_pairs (thread per item: edge_vs_edge against its candidate edges of B; the crossing
-pairs queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates:
-planes_allow; a pass takes the next entry of the pool's edge family, is linked into its pair's
-list there and finds its spring of last step along the pair's list of last step). A pair's vertex
-entries are contiguous; its edge entries are a list (contact.History.e_head, e_next), so that no
-pass over the pairs has to place them: before, the planes pass tallied each pair's passes, a
-reserve pass gave each pair a range from its tally and a write pass put the passes there.
+count_edge_pairs (thread per item: its candidate edges of B that may cross it while the list is
+kept; those crossing pairs queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8
+candidates: edge_vs_edge and planes_allow; a pass takes the next entry of the pool's edge family,
+is linked into its pair's list there and finds its spring of last step along the pair's list of
+last step). A pair's vertex entries are contiguous; its edge entries are a list
+(contact.History.e_head, e_next), so that no pass over the pairs has to place them: before, the
+planes pass tallied each pair's passes, a reserve pass gave each pair a range from its tally and
+a write pass put the passes there.
 
-list_sub_contacts runs only when the list is made (collision.CollisionPipeline.list_contacts), its
-distance tests widened by the pair's list margin; keep_vertex_list then copies the vertex family to the
-other side of the history buffer. Every step runs the two edge-pair passes on the kept items
-(the edge-pair tests are not distance tests, so they are not widened) and screen_vertex_entries,
-which passes on the listed vertex sub-contacts within the gap of every face plane (and zeroes the
-pairs' stiffness sums for both force kernels)."""
+list_sub_contacts and count_edge_pairs run only when the list is made
+(collision.CollisionPipeline.list_contacts): the distance tests widened by the pair's list
+margin, the count's interior test (edges_may_cross) by how far A's edges may move in B's frame
+before the list is made again (a_edge_motion); keep_vertex_list then copies the vertex family to
+the other side of the history buffer. Every step runs the planes pass on the kept crossing pairs
+(exact tests) and screen_vertex_entries, which passes on the listed vertex sub-contacts within
+the gap of every face plane (and zeroes the pairs' stiffness sums for both force kernels)."""
 import warp as wp
 
 from .accumulate import add_count
-from .broad_phase import pair_margin
+from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, vertex_point, vertex_side)
-from .geometry import F0, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
-from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, outside_bits, outside_sets
+from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
+from .narrow_phase import EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross, outside_bits, outside_sets
 
 wp.set_module_options({"enable_backward": False})
 
@@ -248,37 +250,68 @@ def planes_allow(geom: ShapeGeometry, it: EdgeItem, eh: EdgeHit) -> bool:
     return True
 
 
+@wp.struct
+class EdgeMotion:
+    """How far A's edges may move in B's frame while the sub-contact list is kept: each point by
+    `shift` [m], each direction by `turn` [rad]."""
+
+    shift: wp.float64
+    turn: wp.float64
+
+
 @wp.func
-def crossing_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
-    """Bit eb set for the candidate edges eb < EDGE_BITS of B whose closest points with A's edge
-    are interior to both (edge_vs_edge; about 1 in 8 candidates of a dense pile), walking only the
-    set bits (BitWalk): on the CPU, 1e4 pile, the count took 18.6 ms against 22.0 when it stepped
-    through every edge index up to the last candidate."""
+def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
+    """EdgeMotion of the item's edge of A: each body's points move less than half its margin (COM
+    displacement + bound × rotation angle, broad_phase.moved_too_far), so each body turns by less
+    than half its margin over its bound, and B's frame moves a point at distance ρ from B's
+    centre by at most max(1, ρ/bound_B) of B's half margin; ρ is the farther end of the edge."""
+    out = EdgeMotion()
+    ma = motion.margin[it.p.a]
+    mb = motion.margin[it.p.b]
+    rho = wp.max(wp.length(it.a0), wp.length(it.a0 + it.d))  # B's frame: its centre at the origin
+    out.shift = HALF * (ma + wp.max(F1, rho / motion.bound[it.p.b]) * mb)
+    out.turn = HALF * (ma / motion.bound[it.p.a] + mb / motion.bound[it.p.b])
+    return out
+
+
+@wp.func
+def crossing_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge while the list
+    is kept (edges_may_cross with A's edge moved as m allows; unmoved, a superset of the
+    edge_vs_edge crossings, about 1 in 8 candidates of a dense pile), walking only the set bits
+    (BitWalk): on the CPU, 1e4 pile, the count took 18.6 ms against 22.0 when it stepped through
+    every edge index up to the last candidate."""
     crossing = wp.uint64(0)
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
-        if b_edge_hit(geom, it, c.index).valid != 0:
+        e = geom.edge_start[it.p.sb] + c.index
+        if edges_may_cross(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn):
             crossing = crossing | c.mask
         c = bit_walk_next(c)
     return crossing
 
 
 @wp.func
-def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
-    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's edge."""
+def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
+    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's
+    edge, with A moved as m allows (crossing_bits)."""
     sa = it.p.sa
-    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb])
-    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
+    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb]) + m.shift
+    e = geom.edge_start[it.p.sb] + eb
+    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and edges_may_cross(
+        it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn)
 
 
 @wp.kernel(cuda_max_registers=64)
-def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist: History,
+def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
                      errors: wp.array(dtype=wp.int32), workers: int):
-    """Items of the edge-pair work list: edge_vs_edge of A's edge against B's candidate edges;
-    the crossing pairs (item, edge of B) go to work.crossing, an item's together (its queue
-    emptied before the launch: CollisionPipeline.contact), for planes_edge_pairs. Thread 0 also
-    empties this step's edge family and each item's thread its pair's edge list (hist.e_head),
-    which the planes pass fills.
+    """As the sub-contact list is made, after list_sub_contacts: per item of the edge-pair work
+    list, the candidate edges of B that may cross A's edge while the list is kept (crossing_bits,
+    widened by a_edge_motion) go to work.crossing, an item's together (its queue emptied before the
+    launch: CollisionPipeline.list_contacts); each step's planes_edge_pairs then runs the exact
+    tests on them. Run every step with the exact edge_vs_edge instead, this pass was the longest
+    of the 1e4 pile's steps on the H100 (26 of 115 µs, 0aba2a2); the list is made once in 50
+    steps there.
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
@@ -294,16 +327,14 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
     i = wp.tid()
-    if i == 0:  # its adds are in a later launch (planes_edge_pairs)
-        hist.used[1] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
-        hist.e_head[it.slot] = -1  # the pair's items all write it (a slot without items keeps -1)
+        m = a_edge_motion(motion, it)
         neb = geom.edge_count[it.p.sb]
-        bits = crossing_bits(geom, it, work.near_b[it.slot])
+        bits = crossing_bits(geom, it, work.near_b[it.slot], m)
         n = set_bits(bits)
         for eb in range(EDGE_BITS, neb):
-            if far_crossing(geom, it, eb):
+            if far_crossing(geom, it, eb, m):
                 n += 1
         k = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
         end = wp.min(k + n, work.cross_edge.shape[0])
@@ -317,7 +348,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
             k += 1
             w = bit_walk_next(w)
         for eb in range(EDGE_BITS, neb):
-            if far_crossing(geom, it, eb):
+            if far_crossing(geom, it, eb, m):
                 if k < end:
                     work.crossing.slot[k] = i
                     work.cross_edge[k] = eb
@@ -328,18 +359,22 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 @wp.kernel
 def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
                       hist_out: History, errors: wp.array(dtype=wp.int32), workers: int):
-    """Crossing pairs of the count: planes_allow; a pair that passes takes the next entry of this
-    step's edge family (hist_out.used[1], zeroed by the count), is pushed on its pair's list there
-    (atomic exchange of e_head) and finds last step's entry of its feature (previous_edge_entry,
+    """Every step, the crossing pairs the count listed: the exact edge_vs_edge and planes_allow at
+    this step's poses; a pair that passes takes the next entry of this step's edge family
+    (hist_out.used[1], zeroed before the launch), is pushed on its pair's list there (atomic
+    exchange of e_head; every head of hist_out is empty at the step's start, see
+    contact.edge_contact_forces) and finds last step's entry of its feature (previous_edge_entry,
     for the force kernel's spring and hint). Entries past the family's capacity are flagged
-    (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order (items, then B's edge)."""
+    (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order (items, then B's
+    edge), the order of the exact crossings alone, so the widening of the count changes no entry."""
     j = wp.tid()
     cap = hist_out.slot.shape[0] - hist_out.v_cap
     while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
         i = work.crossing.slot[j]
         eb = work.cross_edge[j]
         it = edge_item(geom, bodies, pairs, work, i)
-        allowed = planes_allow(geom, it, b_edge_hit(geom, it, eb))
+        eh = b_edge_hit(geom, it, eb)
+        allowed = eh.valid != 0 and planes_allow(geom, it, eh)
         q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
         if allowed:
             if q < cap:
@@ -429,5 +464,4 @@ def keep_vertex_list(listed: SlotList, src: History, dst: History, flags: ListFl
         s = listed.slot[k]
         dst.v_start[s] = src.v_start[s]
         dst.v_count[s] = src.v_count[s]
-        dst.e_head[s] = -1  # no stale edge list for a slot that lost its items (the count empties the rest)
         k += workers

@@ -13,7 +13,7 @@ normal, out of A) with plane_distance (depth of a point inside a base polyhedron
 """
 import warp as wp
 
-from .geometry import F0, F1, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, point_in_face, unit
+from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, point_in_face, unit
 
 wp.set_module_options({"enable_backward": False})
 
@@ -259,6 +259,45 @@ def edge_vs_edge(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d) -> Edge
     hit.pa = a0 + (s_num / den) * d1
     hit.pb = b0 + (t_num / den) * d2
     return hit
+
+
+@wp.func
+def edges_may_cross(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d, shift: wp.float64,
+                    turn: wp.float64) -> bool:
+    """False only if edge_vs_edge(a0', d1', b0, d2) is invalid for every segment a' moved rigidly
+    from a by at most `shift` [m] at each point and `turn` [rad] in direction (same frame; b
+    fixed): the interior test of edge_vs_edge, widened by bounds on how far its terms can move.
+    From the midpoints (r = a_mid - b_mid), edge_vs_edge's numerators are s_num = den/2 + s_m and
+    t_num = den/2 + t_m with s_m = d1ᵀ M r, M = d2 d2ᵀ - |d2|² I, t_m = |d1|² (d2·r) - (d1·d2)(d1·r)
+    and den = |d1|²|d2|² - (d1·d2)²; the pair crosses only if |s_m| < den/2 and |t_m| < den/2.
+    A rigid motion keeps |d1|: d1' = d1 + e with
+    |e| <= min(min(turn, 2) |d1|, 2 shift), and r' = r + g, |g| <= shift. With |M d1| = |d2| √den,
+    |M r| = |d2| |d2 × r| and |M| = |d2|²:
+    |Δs_m| <= |d2| √den |g| + |e| |d2| |d2 × r| + |d2|² |e||g|;
+    |Δt_m| <= |d1| √den |g| + |e| (|r| + |g|)(|d1||d2| + |d1·d2|) (the first term: |d1|² d2 - (d1·d2) d1
+    has length |d1| √den; the second: (d2·d1')(d1'·r') - (d2·d1)(d1·r'));
+    |Δden| = |(d1'·d2)² - (d1·d2)²| <= |e||d2| (2|d1·d2| + |e||d2|), and <= 2|d2| √den |e| + |d2|² |e|².
+    Parallel pairs are kept (den' may grow). A relative 1e-12 of each term's size covers the
+    round-off of the two evaluations (this one and the exact test at the later pose)."""
+    r = (a0 + HALF * d1) - (b0 + HALF * d2)
+    aa = wp.dot(d1, d1)
+    ee = wp.dot(d2, d2)
+    bb = wp.dot(d1, d2)
+    den = aa * ee - bb * bb
+    s_m = bb * wp.dot(d2, r) - wp.dot(d1, r) * ee
+    t_m = aa * wp.dot(d2, r) - bb * wp.dot(d1, r)
+    l1 = wp.sqrt(aa)
+    l2 = wp.sqrt(ee)
+    lr = wp.length(r)
+    root = wp.sqrt(wp.max(den, F0))
+    g = shift
+    e = wp.min(wp.min(turn, wp.float64(2.0)) * l1, wp.float64(2.0) * g)
+    rounding = wp.float64(1.0e-12) * l1 * l2 * (l1 + l2) * (lr + l1 + l2)
+    dden = e * l2 * wp.min(wp.float64(2.0) * wp.abs(bb) + e * l2, wp.float64(2.0) * root + e * l2)
+    half = HALF * (den + dden) + rounding
+    ds = l2 * root * g + e * l2 * wp.length(wp.cross(d2, r)) + ee * e * g
+    dt = l1 * root * g + e * (lr + g) * (l1 * l2 + wp.abs(bb))
+    return wp.abs(s_m) < half + ds and wp.abs(t_m) < half + dt
 
 
 @wp.func

@@ -19,7 +19,6 @@ wp.set_module_options({"enable_backward": False})
 def cull_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
               hist_out: History, touching: SlotList):
     hist_out.v_count[slot] = 0
-    hist_out.e_head[slot] = -1
     hist_out.stiff[slot] = F0
     a = slot / pairs.max_per_body
     b = pairs.other[slot]
@@ -57,8 +56,8 @@ def cull_pairs(
     contact.vertex_contact_forces). Pairs within their margin of touching are kept (`margins`:
     per body [m], see collision.CollisionPipeline: the lists made from them hold while no point
     of a body moved half its margin).
-    Also clears each listed slot's sub-contact counts and stiffness (written again for the pairs
-    it keeps)."""
+    Also clears each listed slot's vertex count and stiffness (written again for the pairs it
+    keeps; its edge list is empty at every step's start, contact.edge_contact_forces)."""
     k = wp.tid()
     while k < listed.n[0]:
         cull_pair(geom, bodies, pairs, listed.slot[k], margins, hist_out, touching)

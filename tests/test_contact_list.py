@@ -240,6 +240,24 @@ def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, land
     assert_same_motion(direct, graph, device)
 
 
+def test_the_side_a_step_writes_starts_with_empty_edge_lists(device, landed_pour):
+    """The planes pass pushes a step's edge entries on heads the step before emptied (the edge
+    force kernel empties them by the slots their entries were pushed to). After rebuilds that move
+    pairs to other slots (the carry rewrites the slots of the entries it carries), no head of the
+    side the next step writes is left: checked after each of 200 direct steps of the landing pour."""
+    arrays, scalars = landed_pour(device)
+    sim = falling_pour(device, list_margin=3e-3)
+    sim.restore(arrays, scalars)
+    c = sim.collision
+    moved = 0
+    for _ in range(200):
+        other = c.pairs.other.numpy().copy()
+        sim.step()
+        moved += int((c.pairs.other.numpy() != other).any())
+        assert (c.hist[1 - c.parity].e_head.numpy() == -1).all(), f"a head left at step {sim.steps_done}"
+    assert moved >= 2 and int(c.hist[c.parity].used.numpy()[1]) > 0  # slots moved; edge entries listed
+
+
 def test_captured_blocks_list_as_direct_steps(device, landed_pour):
     """The listing sits in a conditional node of the captured block (CPU graphs here, CUDA graphs
     on a GPU): from one landed state, three captured blocks of 20 steps end where 60 directly
@@ -273,3 +291,6 @@ def test_captured_blocks_list_as_direct_steps(device, landed_pour):
                 walked.append(e)
                 e = int(nxt[e - h.v_cap])
         assert n_edge > 0 and sorted(walked) == list(range(h.v_cap, h.v_cap + n_edge))
+        # the side the next step writes has no list left (its planes pass pushes on empty heads;
+        # the rebuilds of these runs carried lists to new slots, which must be emptied too)
+        assert (c.hist[1 - c.parity].e_head.numpy() == -1).all()
