@@ -12,7 +12,7 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, ListFlags, count_edge_pairs, keep_vertex_list, list_or_keep,
+from .kernels.contact_candidates import (EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs, keep_vertex_list,
                                          list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
@@ -296,22 +296,21 @@ class CollisionPipeline:
         The listing and the keep of a list (its vertex family copied into the other side) sit in
         one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
         does neither pays for one node whose flag is down (5.0 µs on the H100,
-        benchmarks/graph_nodes.py) and a one-thread kernel (1.3 µs), where the keep in a
+        benchmarks/graph_nodes.py) and a one-thread kernel (1.3 µs; it also empties the two
+        queues the pass fills, begin_contact_pass), where the keep in a
         conditional node of its own after the pass cost a second 5.0 µs. An if-else node holding
         the whole pass in each branch cost 12.5 µs (docs/model-notes.md)."""
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.launch(list_or_keep, 1, [self.flags], device=self.model.device)
+        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used], device=self.model.device)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        h_out.used[1:2].zero_()  # this step's edge family fills with atomics (the planes pass)
         forces = [geom, bodies, law, self.pairs, h_in, h_out]
         with self._beside(main, side):
-            h_out.used[2:3].zero_()  # the screen's queue
             launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_out])
             if side is not None:
                 side.record_event(self.screened)

@@ -439,9 +439,13 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.kernel
-def list_or_keep(flags: ListFlags):
-    """Single thread, first in a contact pass: either = list_due or keep_due."""
+def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32)):
+    """Single thread, first in a contact pass: either = list_due or keep_due; this step's edge
+    family and vertex screen queue (`used` of the side it writes, [1] and [2]) emptied for the
+    planes pass and the screen, which fill them with atomics (two memset nodes fewer per step)."""
     flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
+    used[1] = 0
+    used[2] = 0
 
 
 @wp.kernel
