@@ -168,9 +168,11 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
             c.list_due.fill_(1)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
+        halt = [c.never] if hasattr(c, "never") else []  # the kernels' halt flag (since 2026-12-14)
+
         def integrate():
             sim.integrate()
-            wp.launch(advance_step, 1, [sim.step_counter], device=dev)
+            wp.launch(advance_step, 1, [sim.step_counter] + halt, device=dev)
 
         split["integrate"] = run_phase(integrate)
         split["rebuild_pairs"] = timed(lambda: sim.collision.rebuild(state, bodies), 3, dev)

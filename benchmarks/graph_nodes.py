@@ -75,11 +75,13 @@ def step_parts(dev, steps: int, repeats: int) -> dict:
     out["contact pass"] = time_graph(lambda: [c.contact(sim.bodies, sim.law) for _ in range(even)], repeats,
                                      dev) / even
 
+    halt = [c.never] if hasattr(c, "never") else []  # the kernels' halt flag (since 2026-12-14)
+
     def rest():
         c.update_pairs(state, sim.bodies, conditional_rebuild=False)
-        wp.launch(clear_wrenches, model.n_bodies, [state.f, state.t], device=dev)
+        wp.launch(clear_wrenches, model.n_bodies, [state.f, state.t] + halt, device=dev)
         sim.integrate()
-        wp.launch(advance_step, 1, [sim.step_counter], device=dev)
+        wp.launch(advance_step, 1, [sim.step_counter] + halt, device=dev)
     out["rest of the step"] = time_graph(lambda: [rest() for _ in range(steps)], repeats, dev) / steps
     return out
 
@@ -116,6 +118,7 @@ def main() -> None:
     sim = Simulator(model, state, reference_speed=REFERENCE_SPEED)
     sim.run(sim.block_steps)  # compiles the kernels
     c = sim.collision
+    halt = [c.never] if hasattr(c, "never") else []  # the kernels' halt flag (since 2026-12-14)
     h_in, h_out = c.hist
     h_out.used.zero_()  # empty lists: every thread of the force kernels finds nothing to do
     resources = {}
@@ -124,7 +127,7 @@ def main() -> None:
         one = wave(k, dev)
         resources[k.key] = dict(wp.get_cuda_kernel_properties(k, dev), full_threads=full[0], wave_threads=one.threads,
                                 wave_block=one.block)
-        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
+        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out] + halt
         for tag, (w, b) in (("full", full), ("wave", one)):
             chains[f"{k.key}_{tag}"] = (lambda k=k, w=w, b=b, inputs=inputs:
                                         wp.launch(k, w, [*inputs, w], device=dev, block_dim=b))
@@ -137,7 +140,7 @@ def main() -> None:
     h_out.used.assign(np.array([h_out.used.numpy()[0], 1, 1], dtype=np.int32))
     for k in (vertex_contact_forces, edge_contact_forces):
         w, b = wave(k, dev)
-        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out]
+        inputs = [model.geometry, sim.bodies, sim.law, c.pairs, h_in, h_out] + halt
         t = time_graph(lambda k=k, w=w, b=b, inputs=inputs:
                        [wp.launch(k, w, [*inputs, w], device=dev, block_dim=b) for _ in range(nodes)], args.repeats, dev)
         rows[f"{k.key}_one_entry"] = t / nodes

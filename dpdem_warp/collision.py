@@ -18,6 +18,9 @@ from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
 
+CROSSINGS_PER_EDGE_ENTRY = 2  # the crossing queue's size over the edge family's (CollisionPipeline)
+
+
 class CollisionPipeline:
     """Broad phase + narrow phase + contact forces of one Model.
 
@@ -25,7 +28,8 @@ class CollisionPipeline:
     list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
     per body; vertex_candidates_per_body, edge_candidates_per_body: entries per body of the
     per-step sub-contact list (it holds the tangential history too; pool = N × each, per family);
-    the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items, crossings).
+    the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items as many,
+    crossings CROSSINGS_PER_EDGE_ENTRY times as many).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     list_margin [m]: the sub-contact list (the pairs kept by the cull, their vertex sub-contacts
     and candidate edges) is made with every exclusion test of a pair widened by the mean of its
@@ -124,15 +128,21 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
-        # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
-        # of B); each list sized as the edge family
+        # one item per (kept pair, candidate edge of A), sized as the edge family, and one crossing
+        # entry per (item, edge of B that may cross it while the list is kept), twice that: cells
+        # side by side list their edge pairs that meet at a corner or lie parallel, which may cross
+        # after the margin's motion (tests/test_bonds.py's fracturing hex sheet: 40 per cell, 0
+        # crossing at any step); at least 1,024, the 144 edge pairs of two cubes a few times over
+        # (a small scene with a margin as large as its bodies lists them all)
+        c_cap = max(1024, CROSSINGS_PER_EDGE_ENTRY * e_cap)
         self.edge_work = EdgeWork()
-        for name in ("slot", "edge", "cross_edge"):
+        for name in ("slot", "edge"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
+        self.edge_work.cross_edge = wp.zeros(c_cap, dtype=wp.int32, device=dev)
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.crossing = SlotList()
-        self.edge_work.crossing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.crossing.slot = wp.zeros(c_cap, dtype=wp.int32, device=dev)
         self.edge_work.crossing.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
@@ -154,6 +164,7 @@ class CollisionPipeline:
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
         self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
+        self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
         self.diagnostics_on = False
         self.diag = Diagnostics()
         self.diag.count = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -286,7 +297,7 @@ class CollisionPipeline:
         wp.capture_if(self.flags.keep_due, on_true=self._keep_list)
         wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
 
-    def contact(self, bodies, law) -> None:
+    def contact(self, bodies, law, halt=None) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed crossing edge
         pairs exactly, screens the listed vertex sub-contacts and evaluates those that pass. On a
@@ -299,23 +310,27 @@ class CollisionPipeline:
         benchmarks/graph_nodes.py) and a one-thread kernel (1.3 µs; it also empties the two
         queues the pass fills, begin_contact_pass), where the keep in a
         conditional node of its own after the pass cost a second 5.0 µs. An if-else node holding
-        the whole pass in each branch cost 12.5 µs (docs/model-notes.md)."""
+        the whole pass in each branch cost 12.5 µs (docs/model-notes.md).
+        halt: a [1] int32 device flag; while it is up the pass does nothing (every kernel returns
+        at once: a captured block's step after the skin trigger, simulator.Simulator); None: never."""
+        halt = self.never if halt is None else halt
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used], device=self.model.device)
+        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, halt], device=self.model.device)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
-        forces = [geom, bodies, law, self.pairs, h_in, h_out]
+        forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
         with self._beside(main, side):
-            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_out])
+            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_out, halt])
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
-        launch(planes_edge_pairs, work.cross_edge.shape[0], [geom, bodies, self.pairs, work, h_in, h_out, self.errors])
+        launch(planes_edge_pairs, work.cross_edge.shape[0],
+               [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:
             main.wait_event(self.screened)
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)
@@ -351,7 +366,7 @@ class CollisionPipeline:
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M
         cap = self.hist[0].slot.shape[0]
-        items = self.edge_work.slot.shape[0]
+        items, crossings = self.edge_work.slot.shape[0], self.edge_work.cross_edge.shape[0]
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
         # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two slot lists, the edge-pair work lists
@@ -359,4 +374,4 @@ class CollisionPipeline:
         # bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
-                   + n * M * 20 + 2 * n * M * 4 + items * 16 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 20 + 2 * n * M * 4 + (items + crossings) * 8 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

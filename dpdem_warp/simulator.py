@@ -96,32 +96,43 @@ class Simulator:
     def _launch_step(self) -> None:
         """One step, launched directly: a rebuild runs within it when the device flags one."""
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True)
-        self._launch_forces_and_motion()
+        self._launch_forces_and_motion(self.collision.never)
 
     def _launch_captured_step(self, gated: bool) -> None:
         """One step of a captured block. Gated, it runs while no body has moved past the pair
-        list's trigger since the rebuild (a conditional node on Motion.skin_used): once one has,
-        it and the rest of the block are skipped, and _run_block rebuilds and launches them
-        directly (kernels/block_control.py). Ungated, the rebuild waits for the block's end."""
+        list's trigger since the rebuild (Motion.skin_used): once one has, every kernel of it and
+        of the rest of the block returns at once (their `halt` flag), and _run_block rebuilds
+        and launches those steps directly (kernels/block_control.py). Ungated, the rebuild waits
+        for the block's end."""
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
-        if gated:
-            wp.capture_if(self.collision.motion.skin_used, on_false=self._launch_forces_and_motion)
-        else:
-            self._launch_forces_and_motion()
+        self._launch_forces_and_motion(self.collision.motion.skin_used if gated else self.collision.never)
 
-    def _launch_forces_and_motion(self) -> None:
+    def _launch_forces_and_motion(self, halt) -> None:
+        """The step's force phases and integration; none of them acts while halt[0] != 0. The
+        contact pass and the integration read the flag in their kernels; the extra phases, whose
+        kernels do not, sit in a conditional node on it when it can rise. Where a conditional
+        node held the whole step, its body running cost 9.1 µs against 1.3 for a kernel alone
+        (H100, benchmarks/graph_nodes.py, docs/model-notes.md)."""
         s = self.state
-        wp.launch(clear_wrenches, self.model.n_bodies, [s.f, s.t], device=self.device)
-        self.collision.contact(self.bodies, self.law)
+        wp.launch(clear_wrenches, self.model.n_bodies, [s.f, s.t, halt], device=self.device)
+        self.collision.contact(self.bodies, self.law, halt)
+        if self.phases and halt is not self.collision.never:
+            wp.capture_if(halt, on_false=self._apply_phases)
+        else:
+            self._apply_phases()
+        self.integrate(halt)
+        wp.launch(advance_step, 1, [self.step_counter, halt], device=self.device)
+
+    def _apply_phases(self) -> None:
         for p in self.phases:
             p.apply(self)
-        self.integrate()
-        wp.launch(advance_step, 1, [self.step_counter], device=self.device)
 
-    def integrate(self) -> None:
-        """Advance the bodies one step with the forces and torques they hold (launch only)."""
+    def integrate(self, halt=None) -> None:
+        """Advance the bodies one step with the forces and torques they hold (launch only);
+        halt: as _launch_forces_and_motion (None: always)."""
         launch_loop(integrate_bodies, self.model.n_bodies,
-                    [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors],
+                    [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors,
+                     self.collision.never if halt is None else halt],
                     self.device, self.integrate_workers)
 
     def step(self) -> None:
@@ -268,8 +279,8 @@ class Simulator:
         if e[kc.ERR_PAIR_OVERFLOW]:
             raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
                                   f"more than max_pairs_per_body={self.collision.M}; raise it")
-        work = ("edge-pair work list overflow ({} items, one per candidate edge of a touching pair, or as many "
-                "crossing edge pairs)")
+        work = ("edge-pair work list overflow ({} items, one per candidate edge of a touching pair, or "
+                f"{self.collision.edge_work.cross_edge.shape[0]} edge pairs that may cross)")
         overflows = ((1, "vertex", "vertex", "sub-contact list overflow (vertex family, {} entries)"),
                      (2, "edge", "edge", "sub-contact list overflow (edge family, {} entries)"),
                      (kc.ERR_EDGE_WORK_BIT, "edge_work", "edge", work))

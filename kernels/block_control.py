@@ -2,10 +2,10 @@
 
 The rebuild cannot sit in a CUDA graph's conditional node (HashGrid.build), so it runs between
 blocks. Once a body has moved past the pair list's trigger (broad_phase.Motion.skin_used, zeroed
-by the rebuild), the list no longer bounds which pairs may touch: each step of a block sits in a
-conditional node that runs it only while that flag is down, so the block stops there, and the
-host rebuilds and launches the block's remaining steps directly (their rebuild decided within
-each step). A captured run thus rebuilds at the same step as a direct one. Before, the rebuild
+by the rebuild), the list no longer bounds which pairs may touch: each kernel of a block's steps
+returns at once while that flag is up (their `halt` argument; the extra force phases sit in a
+conditional node on it), so the block stops there, and the host rebuilds and launches the
+block's remaining steps directly (their rebuild decided within each step). A captured run thus rebuilds at the same step as a direct one. Before, the rebuild
 waited for the block's end, and bodies closing fast could pass into each other unseen
 (tests/test_broad_phase.py)."""
 import warp as wp

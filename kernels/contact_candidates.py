@@ -358,7 +358,8 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 
 @wp.kernel
 def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
-                      hist_out: History, errors: wp.array(dtype=wp.int32), workers: int):
+                      hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
+                      workers: int):
     """Every step, the crossing pairs the count listed: the exact edge_vs_edge and planes_allow at
     this step's poses; a pair that passes takes the next entry of this step's edge family
     (hist_out.used[1], zeroed before the launch), is pushed on its pair's list there (atomic
@@ -366,7 +367,10 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
     contact.edge_contact_forces) and finds last step's entry of its feature (previous_edge_entry,
     for the force kernel's spring and hint). Entries past the family's capacity are flagged
     (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order (items, then B's
-    edge), the order of the exact crossings alone, so the widening of the count changes no entry."""
+    edge), the order of the exact crossings alone, so the widening of the count changes no entry.
+    Nothing while halt[0] != 0 (begin_contact_pass)."""
+    if halt[0] != 0:
+        return
     j = wp.tid()
     cap = hist_out.slot.shape[0] - hist_out.v_cap
     while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
@@ -409,7 +413,7 @@ def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touc
 
 @wp.kernel
 def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist: History,
-                          workers: int):
+                          halt: wp.array(dtype=wp.int32), workers: int):
     """Every step: the vertex-family entries whose vertex is within the gap of the other body's
     bounding reach and of every one of its face planes (the first exits of
     contact.vertex_sub_contact) go to hist.screened; the rest cannot touch and get a zero spring.
@@ -419,7 +423,10 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     queue keeps each warp's entries in list order, which the force kernel then reads (H100, 1e6
     pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2] is zeroed before.
     Also zeroes the stiffness sums of the pairs kept by the cull, which both force kernels add
-    to, so that they wait for this launch alone (CollisionPipeline.contact)."""
+    to, so that they wait for this launch alone (CollisionPipeline.contact). Nothing while
+    halt[0] != 0 (begin_contact_pass)."""
+    if halt[0] != 0:
+        return
     i = wp.tid()
     while i < touching.n[0]:
         hist.stiff[touching.slot[i]] = F0
@@ -439,10 +446,15 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.kernel
-def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32)):
+def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32)):
     """Single thread, first in a contact pass: either = list_due or keep_due; this step's edge
     family and vertex screen queue (`used` of the side it writes, [1] and [2]) emptied for the
-    planes pass and the screen, which fill them with atomics (two memset nodes fewer per step)."""
+    planes pass and the screen, which fill them with atomics (two memset nodes fewer per step).
+    While halt[0] != 0 (a captured block's step after the skin trigger) the pass does nothing:
+    either = 0, and its kernels return at once."""
+    if halt[0] != 0:
+        flags.either[0] = 0
+        return
     flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
     used[1] = 0
     used[2] = 0

@@ -81,10 +81,14 @@ def integrate_bodies(
     dt: wp.float64,
     step: wp.array(dtype=wp.int32),
     errors: wp.array(dtype=wp.int32),
+    halt: wp.array(dtype=wp.int32),
     workers: int,
 ):
     """Advance every body one step (integrate_body), `workers` threads each taking every
-    workers-th body (launching.launch_loop)."""
+    workers-th body (launching.launch_loop); nothing while halt[0] != 0 (a captured block's step
+    after the skin trigger, dpdem_warp.simulator)."""
+    if halt[0] != 0:
+        return
     i = wp.tid()
     while i < bodies.x.shape[0]:
         integrate_body(bodies, inertia, gravity, dt, step, errors, i)
@@ -92,15 +96,20 @@ def integrate_bodies(
 
 
 @wp.kernel
-def clear_wrenches(f: wp.array(dtype=wp.vec3d), t: wp.array(dtype=wp.vec3d)):
+def clear_wrenches(f: wp.array(dtype=wp.vec3d), t: wp.array(dtype=wp.vec3d), halt: wp.array(dtype=wp.int32)):
     """Thread per body, first in a step's force phases: its force [N] and torque [N m] (world)
-    zeroed, for the phases to add to (one launch rather than a memset of each)."""
+    zeroed, for the phases to add to (one launch rather than a memset of each); nothing while
+    halt[0] != 0 (integrate_bodies)."""
+    if halt[0] != 0:
+        return
     i = wp.tid()
     f[i] = wp.vec3d(F0, F0, F0)
     t[i] = wp.vec3d(F0, F0, F0)
 
 
 @wp.kernel
-def advance_step(step: wp.array(dtype=wp.int32)):
-    """Single thread: the device-side step counter (names the step in error reports)."""
-    step[0] = step[0] + 1
+def advance_step(step: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32)):
+    """Single thread: the device-side step counter (names the step in error reports; a captured
+    block's count of the steps it ran), not advanced while halt[0] != 0 (integrate_bodies)."""
+    if halt[0] == 0:
+        step[0] = step[0] + 1
