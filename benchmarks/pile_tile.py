@@ -108,8 +108,11 @@ def contact_stats(sim: Simulator) -> dict:
                    edge_candidates_per_body=float(used[1] / sim.model.n_bodies))
     if len(used) >= 3:  # vertex entries left by that step's screen
         out["vertex_screened_per_body"] = float(used[2] / sim.model.n_bodies)
-    # edge pairs the planes pass tests each step (the count's crossings: listed with the list since 2026-12-14)
+    # edge pairs the planes pass tested in that step (the count's crossings)
     out["crossing_pairs_per_body"] = float(c.edge_work.crossing.n.numpy()[0] / sim.model.n_bodies)
+    if hasattr(c.edge_work, "live"):  # items the count tests each step (those that may cross, since 2026-12-14)
+        out["live_items_per_body"] = float(c.edge_work.live.n.numpy()[0] / sim.model.n_bodies)
+        out["items_per_body"] = float(c.edge_work.n.numpy()[0] / sim.model.n_bodies)
     return out
 
 

@@ -13,12 +13,9 @@ from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs, keep_vertex_list,
-                                         list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
+                                         list_may_cross, list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
-
-
-CROSSINGS_PER_EDGE_ENTRY = 2  # the crossing queue's size over the edge family's (CollisionPipeline)
 
 
 class CollisionPipeline:
@@ -28,8 +25,7 @@ class CollisionPipeline:
     list rebuilds (rebuilt sooner when a body moved more than skin/2); max_pairs_per_body: slots
     per body; vertex_candidates_per_body, edge_candidates_per_body: entries per body of the
     per-step sub-contact list (it holds the tangential history too; pool = N × each, per family);
-    the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items as many,
-    crossings CROSSINGS_PER_EDGE_ENTRY times as many).
+    the edge one also sizes the edge-pair work lists (contact_candidates.EdgeWork: items, crossings).
     large_factor: bodies with a bounding radius above large_factor × the median are 'large'.
     list_margin [m]: the sub-contact list (the pairs kept by the cull, their vertex sub-contacts
     and candidate edges) is made with every exclusion test of a pair widened by the mean of its
@@ -128,21 +124,19 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
-        # one item per (kept pair, candidate edge of A), sized as the edge family, and one crossing
-        # entry per (item, edge of B that may cross it while the list is kept), twice that: cells
-        # side by side list their edge pairs that meet at a corner or lie parallel, which may cross
-        # after the margin's motion (tests/test_bonds.py's fracturing hex sheet: 40 per cell, 0
-        # crossing at any step); at least 1,024, the 144 edge pairs of two cubes a few times over
-        # (a small scene with a margin as large as its bodies lists them all)
-        c_cap = max(1024, CROSSINGS_PER_EDGE_ENTRY * e_cap)
+        # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
+        # of B); each list sized as the edge family
         self.edge_work = EdgeWork()
-        for name in ("slot", "edge"):
+        for name in ("slot", "edge", "cross_edge"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
-        self.edge_work.cross_edge = wp.zeros(c_cap, dtype=wp.int32, device=dev)
+        self.edge_work.may_cross = wp.zeros(e_cap, dtype=wp.uint64, device=dev)
+        self.edge_work.live = SlotList()
+        self.edge_work.live.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.live.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.crossing = SlotList()
-        self.edge_work.crossing.slot = wp.zeros(c_cap, dtype=wp.int32, device=dev)
+        self.edge_work.crossing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
         self.edge_work.crossing.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
@@ -264,7 +258,7 @@ class CollisionPipeline:
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
         the cull and the candidate listing with them, into this step's side of the double buffer,
-        the edge pairs that may cross while the list is kept (count_edge_pairs); the reference
+        the edge pairs that may cross while the list is kept (list_may_cross); the reference
         poses of the motion check."""
         geom = self.model.geometry
         h_out = self.hist[1 - self.parity]
@@ -280,8 +274,8 @@ class CollisionPipeline:
         self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, margins, h_out,
                                                self.edge_work, self.errors, self.flags])
         work = self.edge_work
-        work.crossing.n.zero_()
-        self._launch(count_edge_pairs, work.slot.shape[0], [geom, bodies, self.pairs, work, self.motion, self.errors])
+        work.live.n.zero_()
+        self._launch(list_may_cross, work.slot.shape[0], [geom, bodies, self.pairs, work, self.motion])
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)
 
@@ -317,7 +311,8 @@ class CollisionPipeline:
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, halt], device=self.model.device)
+        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, self.edge_work.crossing.n, halt],
+                  device=self.model.device)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch
@@ -329,6 +324,7 @@ class CollisionPipeline:
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
+        launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
         launch(planes_edge_pairs, work.cross_edge.shape[0],
                [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:
@@ -366,12 +362,12 @@ class CollisionPipeline:
     def memory_bytes(self) -> int:
         n, M = self.model.n_bodies, self.M
         cap = self.hist[0].slot.shape[0]
-        items, crossings = self.edge_work.slot.shape[0], self.edge_work.cross_edge.shape[0]
+        items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
         # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two slot lists, the edge-pair work lists
-        # (per item slot and edge; per crossing entry its item and edge; per slot B's candidate
-        # bits), the bonds' slots, the reference poses and bounds of the motion check
+        # (per item slot, edge, the bits of B's edges that may cross and its place in the live list; per
+        # crossing entry its item and edge; per slot B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
-                   + n * M * 20 + 2 * n * M * 4 + (items + crossings) * 8 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 20 + 2 * n * M * 4 + items * 28 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

@@ -57,8 +57,8 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                           "hold the tangential history)", lambda v: v >= 1),
         "edge_candidates_per_body": Key(int, 32, "", ">= 1", "edge-pair sub-contact list entries per body; also "
                                         "the items per body of the edge-pair work list (one per touching "
-                                        "pair and candidate edge of its first body) and, twice that, of its "
-                                        "queue of edge pairs that may cross",
+                                        "pair and candidate edge of its first body) and of its queue of "
+                                        "crossing edge pairs",
                                         lambda v: v >= 1),
     },
     "materials": {

@@ -234,10 +234,9 @@ class Simulator:
         out["contact/list_due"] = c.list_due
         out["contact/keep_due"] = c.flags.keep_due
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
-        for name in ("slot", "edge", "near_b", "n", "cross_edge"):
+        for name in ("slot", "edge", "near_b", "n", "may_cross"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
-        out["contact/edge_work/crossing_slot"] = c.edge_work.crossing.slot
-        out["contact/edge_work/crossing_n"] = c.edge_work.crossing.n
+        out["contact/edge_work/live_slot"], out["contact/edge_work/live_n"] = c.edge_work.live.slot, c.edge_work.live.n
         out["contact/steps_since"] = c.steps_since
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):
@@ -279,8 +278,8 @@ class Simulator:
         if e[kc.ERR_PAIR_OVERFLOW]:
             raise SimulationError(f"pair list overflow: a body has {int(e[kc.ERR_PAIR_OVERFLOW])} potential partners, "
                                   f"more than max_pairs_per_body={self.collision.M}; raise it")
-        work = ("edge-pair work list overflow ({} items, one per candidate edge of a touching pair, or "
-                f"{self.collision.edge_work.cross_edge.shape[0]} edge pairs that may cross)")
+        work = ("edge-pair work list overflow ({} items, one per candidate edge of a touching pair, or as many "
+                "crossing edge pairs)")
         overflows = ((1, "vertex", "vertex", "sub-contact list overflow (vertex family, {} entries)"),
                      (2, "edge", "edge", "sub-contact list overflow (edge family, {} entries)"),
                      (kc.ERR_EDGE_WORK_BIT, "edge_work", "edge", work))

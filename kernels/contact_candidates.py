@@ -6,23 +6,23 @@ whose two ends share an outside plane of A, edges out of the other body's boundi
 pairs whose closest points are not interior to both edges (edge_vs_edge) or lie outside face
 planes as planes_allow states: the exact pre-tests of contact.edge_sub_contact.
 
-Three launches, so that no thread loops over all edge pairs of a pair (on a GPU the
+Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the
 pair-per-thread loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex
 candidates, candidate edges of both bodies, one work item per candidate edge of A),
-count_edge_pairs (thread per item: its candidate edges of B that may cross it while the list is
-kept; those crossing pairs queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8
-candidates: edge_vs_edge and planes_allow; a pass takes the next entry of the pool's edge family,
-is linked into its pair's list there and finds its spring of last step along the pair's list of
-last step). A pair's vertex entries are contiguous; its edge entries are a list
-(contact.History.e_head, e_next), so that no pass over the pairs has to place them: before, the
-planes pass tallied each pair's passes, a reserve pass gave each pair a range from its tally and
-a write pass put the passes there.
+list_may_cross (thread per item: its candidate edges of B that may cross it while the list is
+kept), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing pairs
+queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates: planes_allow;
+a pass takes the next entry of the pool's edge family, is linked into its pair's list there and
+finds its spring of last step along the pair's list of last step). A pair's vertex entries are
+contiguous; its edge entries are a list (contact.History.e_head, e_next), so that no pass over
+the pairs has to place them: before, the planes pass tallied each pair's passes, a reserve pass
+gave each pair a range from its tally and a write pass put the passes there.
 
-list_sub_contacts and count_edge_pairs run only when the list is made
+list_sub_contacts and list_may_cross run only when the list is made
 (collision.CollisionPipeline.list_contacts): the distance tests widened by the pair's list
-margin, the count's interior test (edges_may_cross) by how far A's edges may move in B's frame
-before the list is made again (a_edge_motion); keep_vertex_list then copies the vertex family to
-the other side of the history buffer. Every step runs the planes pass on the kept crossing pairs
+margin, the interior test of the edge pairs (edges_may_cross) by how far A's edges may move in
+B's frame before the list is made again (a_edge_motion); keep_vertex_list then copies the vertex
+family to the other side of the history buffer. Every step runs the count and the planes pass
 (exact tests) and screen_vertex_entries, which passes on the listed vertex sub-contacts within
 the gap of every face plane (and zeroes the pairs' stiffness sums for both force kernels)."""
 import warp as wp
@@ -108,13 +108,17 @@ class EdgeWork:
     """Work lists of the edge-pair tests: one item per (pair, candidate edge of A), so that the
     edge_vs_edge tests of a pair are spread over threads, and one entry per crossing (item, edge
     of B), so that the planes tests are too. Per pair slot, near_b holds the candidate edges of
-    B (bits, edges < EDGE_BITS)."""
+    B (bits, edges < EDGE_BITS); per item, may_cross holds those of them that may cross it while
+    the list is kept, and `live` the items that have any."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
     near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
-    crossing: SlotList  # per crossing pair: its item (`slot` holds item indices; n zeroed before the count)
+    # per item: B's edges eb < EDGE_BITS that may cross A's edge while the list is kept
+    may_cross: wp.array(dtype=wp.uint64)
+    live: SlotList  # the items with such an edge, or with edges past EDGE_BITS that may (`slot`: item indices)
+    crossing: SlotList  # per crossing pair this step: its item (`slot` holds item indices; n zeroed before the count)
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
 
 
@@ -275,26 +279,23 @@ def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
 
 
 @wp.func
-def crossing_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
-    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge while the list
-    is kept (edges_may_cross with A's edge moved as m allows; unmoved, a superset of the
-    edge_vs_edge crossings, about 1 in 8 candidates of a dense pile), walking only the set bits
-    (BitWalk): on the CPU, 1e4 pile, the count took 18.6 ms against 22.0 when it stepped through
-    every edge index up to the last candidate."""
-    crossing = wp.uint64(0)
+def may_cross_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge while the
+    list is kept (edges_may_cross with A's edge moved as m allows), walking only the set bits."""
+    out = wp.uint64(0)
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
         e = geom.edge_start[it.p.sb] + c.index
         if edges_may_cross(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn):
-            crossing = crossing | c.mask
+            out = out | c.mask
         c = bit_walk_next(c)
-    return crossing
+    return out
 
 
 @wp.func
-def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
-    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's
-    edge, with A moved as m allows (crossing_bits)."""
+def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
+    """Edge eb >= EDGE_BITS of B (no candidate bit) may come within A's bounding reach and cross
+    A's edge, with A moved as m allows."""
     sa = it.p.sa
     reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb]) + m.shift
     e = geom.edge_start[it.p.sb] + eb
@@ -303,19 +304,67 @@ def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> b
 
 
 @wp.kernel(cuda_max_registers=64)
-def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
-                     errors: wp.array(dtype=wp.int32), workers: int):
+def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
+                   workers: int):
     """As the sub-contact list is made, after list_sub_contacts: per item of the edge-pair work
-    list, the candidate edges of B that may cross A's edge while the list is kept (crossing_bits,
-    widened by a_edge_motion) go to work.crossing, an item's together (its queue emptied before the
-    launch: CollisionPipeline.list_contacts); each step's planes_edge_pairs then runs the exact
-    tests on them. Run every step with the exact edge_vs_edge instead, this pass was the longest
-    of the 1e4 pile's steps on the H100 (26 of 115 µs, 0aba2a2); the list is made once in 50
-    steps there.
+    list, the candidate edges of B that may cross A's edge while the list is kept (may_cross_bits,
+    widened by a_edge_motion; about 1 in 6 candidates of the 1e4 pile, where about 1 in 8 cross at
+    a step) into work.may_cross, and the items with any into work.live (n zeroed before), for
+    each step's count_edge_pairs."""
+    i = wp.tid()
+    while i < wp.min(work.n[0], work.slot.shape[0]):
+        it = edge_item(geom, bodies, pairs, work, i)
+        m = a_edge_motion(motion, it)
+        bits = may_cross_bits(geom, it, work.near_b[it.slot], m)
+        work.may_cross[i] = bits
+        live = bits != wp.uint64(0)
+        for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):
+            if not live:
+                live = far_may_cross(geom, it, eb, m)
+        k = add_count(work.live.n, 0, wp.where(live, 1, 0))  # every thread: the warp adds once
+        if live:
+            work.live.slot[k] = i
+        i += workers
+
+
+@wp.func
+def crossing_bits(geom: ShapeGeometry, it: EdgeItem, bits: wp.uint64) -> wp.uint64:
+    """Those of the edges eb (bits) of B whose closest points with A's edge are interior to both
+    (edge_vs_edge), walking only the set bits (BitWalk): on the CPU, 1e4 pile, the count took
+    18.6 ms against 22.0 when it stepped through every edge index up to the last candidate."""
+    crossing = wp.uint64(0)
+    c = bit_walk(bits)
+    while c.rest != wp.uint64(0):
+        if b_edge_hit(geom, it, c.index).valid != 0:
+            crossing = crossing | c.mask
+        c = bit_walk_next(c)
+    return crossing
+
+
+@wp.func
+def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
+    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's edge."""
+    sa = it.p.sa
+    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb])
+    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
+
+
+@wp.kernel(cuda_max_registers=64)
+def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork,
+                     errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32), workers: int):
+    """Every step, the live items of the edge-pair work list (those that may cross, list_may_cross):
+    edge_vs_edge of A's edge against those edges of B; the crossing pairs go to work.crossing,
+    an item's together (its queue emptied by begin_contact_pass), for planes_edge_pairs. Run over
+    every item and all of its candidate edges of B (8 times the tests that cross), this pass was
+    the longest of the 1e4 pile's steps on the H100 (26 of 115 µs, 0aba2a2). Nothing while
+    halt[0] != 0 (begin_contact_pass).
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
     against 3.45 for this kernel with the planes loop (benchmarks/results/h100_planes_pass_vs_1b9031f.json).
+    The kept list of crossing pairs that may cross, a thread each in the planes pass (d277ff2),
+    was 12 times the crossings of a hex sheet at rest (side-by-side cells: parallel edges, edges
+    meeting at corners), and the 1e6-cell sheet's step took 1.68 ms against 1.50.
     An item's crossings are counted first, then queued with one add_count per item: edges past
     EDGE_BITS (shapes of more than 64 edges) are tested twice. Queueing them as found, with the
     add_count right after the bit loop, gave the same lists but on the H100 (1e6 pour) the count
@@ -326,49 +375,49 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     Capped at 64 registers (ptxas sm_90: 68/92 B of spills): with the planes loop, on the H100,
     1e5-body settled pile (e49af4e), 0.345 ms against 0.393 uncapped and 0.364 at 80
     (benchmarks/results/h100_e49af4e_vs_e59bde5.json)."""
-    i = wp.tid()
-    while i < wp.min(work.n[0], work.slot.shape[0]):
+    if halt[0] != 0:
+        return
+    k = wp.tid()
+    while k < wp.min(work.live.n[0], work.live.slot.shape[0]):
+        i = work.live.slot[k]
         it = edge_item(geom, bodies, pairs, work, i)
-        m = a_edge_motion(motion, it)
         neb = geom.edge_count[it.p.sb]
-        bits = crossing_bits(geom, it, work.near_b[it.slot], m)
+        bits = crossing_bits(geom, it, work.may_cross[i])
         n = set_bits(bits)
         for eb in range(EDGE_BITS, neb):
-            if far_crossing(geom, it, eb, m):
+            if far_crossing(geom, it, eb):
                 n += 1
-        k = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
-        end = wp.min(k + n, work.cross_edge.shape[0])
-        if k + n > end:
+        q = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
+        end = wp.min(q + n, work.cross_edge.shape[0])
+        if q + n > end:
             wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
         w = bit_walk(bits)
         while w.rest != wp.uint64(0):
-            if k < end:
-                work.crossing.slot[k] = i
-                work.cross_edge[k] = w.index
-            k += 1
+            if q < end:
+                work.crossing.slot[q] = i
+                work.cross_edge[q] = w.index
+            q += 1
             w = bit_walk_next(w)
         for eb in range(EDGE_BITS, neb):
-            if far_crossing(geom, it, eb, m):
-                if k < end:
-                    work.crossing.slot[k] = i
-                    work.cross_edge[k] = eb
-                k += 1
-        i += workers
+            if far_crossing(geom, it, eb):
+                if q < end:
+                    work.crossing.slot[q] = i
+                    work.cross_edge[q] = eb
+                q += 1
+        k += workers
 
 
 @wp.kernel
 def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
                       hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
                       workers: int):
-    """Every step, the crossing pairs the count listed: the exact edge_vs_edge and planes_allow at
-    this step's poses; a pair that passes takes the next entry of this step's edge family
-    (hist_out.used[1], zeroed before the launch), is pushed on its pair's list there (atomic
-    exchange of e_head; every head of hist_out is empty at the step's start, see
-    contact.edge_contact_forces) and finds last step's entry of its feature (previous_edge_entry,
-    for the force kernel's spring and hint). Entries past the family's capacity are flagged
-    (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order (items, then B's
-    edge), the order of the exact crossings alone, so the widening of the count changes no entry.
-    Nothing while halt[0] != 0 (begin_contact_pass)."""
+    """Crossing pairs of the count: planes_allow; a pair that passes takes the next entry of this
+    step's edge family (hist_out.used[1], zeroed by begin_contact_pass), is pushed on its pair's
+    list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
+    see contact.edge_contact_forces) and finds last step's entry of its feature
+    (previous_edge_entry, for the force kernel's spring and hint). Entries past the family's
+    capacity are flagged (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order
+    (items, then B's edge). Nothing while halt[0] != 0 (begin_contact_pass)."""
     if halt[0] != 0:
         return
     j = wp.tid()
@@ -377,8 +426,7 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
         i = work.crossing.slot[j]
         eb = work.cross_edge[j]
         it = edge_item(geom, bodies, pairs, work, i)
-        eh = b_edge_hit(geom, it, eb)
-        allowed = eh.valid != 0 and planes_allow(geom, it, eh)
+        allowed = planes_allow(geom, it, b_edge_hit(geom, it, eb))
         q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
         if allowed:
             if q < cap:
@@ -446,10 +494,12 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.kernel
-def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32)):
+def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), crossings: wp.array(dtype=wp.int32),
+                       halt: wp.array(dtype=wp.int32)):
     """Single thread, first in a contact pass: either = list_due or keep_due; this step's edge
-    family and vertex screen queue (`used` of the side it writes, [1] and [2]) emptied for the
-    planes pass and the screen, which fill them with atomics (two memset nodes fewer per step).
+    family and vertex screen queue (`used` of the side it writes, [1] and [2]) and the queue of
+    crossing pairs (EdgeWork.crossing.n) emptied for the planes pass, the screen and the count,
+    which fill them with atomics (three memset nodes fewer per step).
     While halt[0] != 0 (a captured block's step after the skin trigger) the pass does nothing:
     either = 0, and its kernels return at once."""
     if halt[0] != 0:
@@ -458,6 +508,7 @@ def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), halt: w
     flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
     used[1] = 0
     used[2] = 0
+    crossings[0] = 0
 
 
 @wp.kernel

@@ -514,6 +514,8 @@ def test_sub_contact_list_overflow_raises(run):
     for name in ("slot", "edge", "cross_edge"):
         setattr(work, name, wp.zeros(cap, dtype=wp.int32, device=run["device"]))
     work.crossing.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
+    work.live.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
+    work.may_cross = wp.zeros(cap, dtype=wp.uint64, device=run["device"])
     sim.step()
     assert sim.collision.errors.numpy()[kc.ERR_POOL_OVERFLOW] == 2
     with pytest.raises(SimulationError, match="edge family.*edge_candidates_per_body"):
