@@ -34,7 +34,7 @@ FORMAT = "dpdem_warp.checkpoint"
 FORMAT_VERSION = 5  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
 # 3: it does not (the pair's tally that replaced it is zero between steps, so it is not stored);
 # 4: a pair's edge entries are a list (contact/history*/e_head, e_next), not a range (e_start, e_count);
-# 5: the kept sub-contact list has the edge pairs that may cross (contact/edge_work/may_cross, live_*)
+# 5: the kept sub-contact list has the edge pairs that may cross (contact/edge_work/may_cross, live_*, kept, ...)
 
 
 class CheckpointError(RuntimeError):

@@ -12,8 +12,9 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs, keep_vertex_list,
-                                         list_may_cross, list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
+from .kernels.contact_candidates import (EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs, emit_edge_work,
+                                         keep_vertex_list, list_may_cross, list_sub_contacts, planes_edge_pairs,
+                                         screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -124,19 +125,23 @@ class CollisionPipeline:
             return s
 
         self.listed, self.touching = slot_list(), slot_list()  # occupied slots; slots the cull kept
-        # one item per (kept pair, candidate edge of A), one crossing entry per (item, crossing edge
-        # of B); each list sized as the edge family
+        # one item per (kept pair, candidate edge of A), sized as the edge family; one crossing entry
+        # per (item, edge of B that may cross or crosses), twice that
         self.edge_work = EdgeWork()
-        for name in ("slot", "edge", "cross_edge"):
+        for name in ("slot", "edge"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
+        # the kept pairs that may cross are at most twice the items (contact_candidates.keep_pairs)
+        self.edge_work.cross_edge = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
         self.edge_work.may_cross = wp.zeros(e_cap, dtype=wp.uint64, device=dev)
+        self.edge_work.tally = wp.zeros(4, dtype=wp.int32, device=dev)
+        self.edge_work.kept = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.live = SlotList()
         self.edge_work.live.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
         self.edge_work.live.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.crossing = SlotList()
-        self.edge_work.crossing.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.crossing.slot = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
         self.edge_work.crossing.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.carried = history(pool=False)  # per-slot history under the new pair list, during a rebuild
         self.motion = bp.Motion()
@@ -258,8 +263,8 @@ class CollisionPipeline:
     def list_contacts(self, bodies) -> None:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
         the cull and the candidate listing with them, into this step's side of the double buffer,
-        the edge pairs that may cross while the list is kept (list_may_cross); the reference
-        poses of the motion check."""
+        the edge pairs that may cross while the list is kept (list_may_cross), kept as crossing
+        pairs or left to each step's count (emit_edge_work); the reference poses of the motion check."""
         geom = self.model.geometry
         h_out = self.hist[1 - self.parity]
         h_out.used.zero_()
@@ -275,7 +280,11 @@ class CollisionPipeline:
                                                self.edge_work, self.errors, self.flags])
         work = self.edge_work
         work.live.n.zero_()
+        work.tally.zero_()
+        work.kept.zero_()
         self._launch(list_may_cross, work.slot.shape[0], [geom, bodies, self.pairs, work, self.motion])
+        self._launch(emit_edge_work, work.slot.shape[0], [work, self.errors])
+        wp.copy(work.crossing.n, work.kept)  # this step's queue too (begin_contact_pass set the old count)
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)
 
@@ -311,7 +320,7 @@ class CollisionPipeline:
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, self.edge_work.crossing.n, halt],
+        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, self.edge_work, halt],
                   device=self.model.device)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
@@ -366,8 +375,8 @@ class CollisionPipeline:
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
         # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two slot lists, the edge-pair work lists
-        # (per item slot, edge, the bits of B's edges that may cross and its place in the live list; per
+        # (per item slot, edge, the bits of B's edges that may cross and its place in the live list; two
         # crossing entry its item and edge; per slot B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
-                   + n * M * 20 + 2 * n * M * 4 + items * 28 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)
+                   + n * M * 20 + 2 * n * M * 4 + items * 36 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

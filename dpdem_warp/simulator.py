@@ -237,6 +237,9 @@ class Simulator:
         for name in ("slot", "edge", "near_b", "n", "may_cross"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
         out["contact/edge_work/live_slot"], out["contact/edge_work/live_n"] = c.edge_work.live.slot, c.edge_work.live.n
+        for name in ("cross_edge", "kept"):  # the kept pairs that may cross: crossing entries [0, kept)
+            out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
+        out["contact/edge_work/crossing_slot"] = c.edge_work.crossing.slot
         out["contact/steps_since"] = c.steps_since
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):

@@ -117,9 +117,14 @@ class EdgeWork:
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     # per item: B's edges eb < EDGE_BITS that may cross A's edge while the list is kept
     may_cross: wp.array(dtype=wp.uint64)
-    live: SlotList  # the items with such an edge, or with edges past EDGE_BITS that may (`slot`: item indices)
-    crossing: SlotList  # per crossing pair this step: its item (`slot` holds item indices; n zeroed before the count)
+    # [3] at the listing: edge pairs that may cross, items with any (live), edge pairs crossing then
+    tally: wp.array(dtype=wp.int32)
+    live: SlotList  # the live items the count tests each step (`slot`: item indices; none when kept)
+    # per crossing pair: its item (`slot` holds item indices); [0, kept[0]) the kept pairs that may
+    # cross, then this step's crossings from the count (n set to kept[0] by begin_contact_pass)
+    crossing: SlotList
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
+    kept: wp.array(dtype=wp.int32)  # [1] pairs that may cross kept as crossing pairs (0: the count tests them)
 
 
 @wp.struct
@@ -303,30 +308,6 @@ def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> 
         it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn)
 
 
-@wp.kernel(cuda_max_registers=64)
-def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
-                   workers: int):
-    """As the sub-contact list is made, after list_sub_contacts: per item of the edge-pair work
-    list, the candidate edges of B that may cross A's edge while the list is kept (may_cross_bits,
-    widened by a_edge_motion; about 1 in 6 candidates of the 1e4 pile, where about 1 in 8 cross at
-    a step) into work.may_cross, and the items with any into work.live (n zeroed before), for
-    each step's count_edge_pairs."""
-    i = wp.tid()
-    while i < wp.min(work.n[0], work.slot.shape[0]):
-        it = edge_item(geom, bodies, pairs, work, i)
-        m = a_edge_motion(motion, it)
-        bits = may_cross_bits(geom, it, work.near_b[it.slot], m)
-        work.may_cross[i] = bits
-        live = bits != wp.uint64(0)
-        for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):
-            if not live:
-                live = far_may_cross(geom, it, eb, m)
-        k = add_count(work.live.n, 0, wp.where(live, 1, 0))  # every thread: the warp adds once
-        if live:
-            work.live.slot[k] = i
-        i += workers
-
-
 @wp.func
 def crossing_bits(geom: ShapeGeometry, it: EdgeItem, bits: wp.uint64) -> wp.uint64:
     """Those of the edges eb (bits) of B whose closest points with A's edge are interior to both
@@ -347,6 +328,75 @@ def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
     sa = it.p.sa
     reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb])
     return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
+
+
+@wp.kernel(cuda_max_registers=64)
+def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
+                   workers: int):
+    """As the sub-contact list is made, after list_sub_contacts: per item of the edge-pair work
+    list, the candidate edges of B that may cross A's edge while the list is kept (may_cross_bits,
+    widened by a_edge_motion) into work.may_cross, the items with any (or with edges past
+    EDGE_BITS that may) into work.live (n zeroed before), and the tally (zeroed before) from
+    which emit_edge_work chooses how each step tests them: pairs that may cross, live items,
+    pairs crossing at this pose, and pairs past EDGE_BITS that may cross."""
+    i = wp.tid()
+    while i < wp.min(work.n[0], work.slot.shape[0]):
+        it = edge_item(geom, bodies, pairs, work, i)
+        m = a_edge_motion(motion, it)
+        bits = may_cross_bits(geom, it, work.near_b[it.slot], m)
+        work.may_cross[i] = bits
+        far = int(0)
+        for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):
+            if far_may_cross(geom, it, eb, m):
+                far += 1
+        n = set_bits(bits) + far
+        add_count(work.tally, 0, n)  # every thread: the warp adds once
+        add_count(work.tally, 1, wp.where(n > 0, 1, 0))
+        add_count(work.tally, 2, set_bits(crossing_bits(geom, it, bits)))
+        add_count(work.tally, 3, far)
+        k = add_count(work.live.n, 0, wp.where(n > 0, 1, 0))
+        if n > 0:
+            work.live.slot[k] = i
+        i += workers
+
+
+@wp.func
+def keep_pairs(work: EdgeWork) -> bool:
+    """Keep the pairs that may cross as crossing pairs (each step's planes pass tests them, a thread
+    each: no count) when there are no more of them than the count's threads and its crossings
+    would be (a thread each, a pose each), and none is past EDGE_BITS; else each step's count
+    tests the live items. H100, same call: the 1e4 pile (9.15 pairs per body may cross, 6.55 live
+    items, 7.12 crossing) ran 10,202 steps/s with the pairs kept against 9,429 with the count; the
+    1e6-cell hex sheet (at 1e4 cells 36,728 pairs, 12,234 live items, 3,099 crossing: side-by-side
+    cells' parallel edges and edges meeting at corners) 1.68 ms per step kept against 1.50."""
+    return work.tally[3] == 0 and work.tally[0] <= work.tally[1] + work.tally[2]
+
+
+@wp.kernel
+def emit_edge_work(work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
+    """After list_may_cross, if keep_pairs: each item's pairs that may cross into the crossing queue
+    (work.kept, zeroed before, counts them), and no live item for the count (thread 0); else
+    nothing (kept stays 0). Pairs past the queue's capacity are flagged as the work list's."""
+    if not keep_pairs(work):
+        return
+    i = wp.tid()
+    if i == 0:
+        work.live.n[0] = 0
+    while i < wp.min(work.n[0], work.slot.shape[0]):
+        bits = work.may_cross[i]
+        n = set_bits(bits)
+        q = add_count(work.kept, 0, n)  # every thread: the warp adds once
+        end = wp.min(q + n, work.cross_edge.shape[0])
+        if q + n > end:
+            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
+        w = bit_walk(bits)
+        while w.rest != wp.uint64(0):
+            if q < end:
+                work.crossing.slot[q] = i
+                work.cross_edge[q] = w.index
+            q += 1
+            w = bit_walk_next(w)
+        i += workers
 
 
 @wp.kernel(cuda_max_registers=64)
@@ -411,7 +461,8 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
                       hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
                       workers: int):
-    """Crossing pairs of the count: planes_allow; a pair that passes takes the next entry of this
+    """Crossing pairs (the kept pairs that may cross, then the count's): edge_vs_edge and
+    planes_allow at this step's poses; a pair that passes takes the next entry of this
     step's edge family (hist_out.used[1], zeroed by begin_contact_pass), is pushed on its pair's
     list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
     see contact.edge_contact_forces) and finds last step's entry of its feature
@@ -426,7 +477,8 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
         i = work.crossing.slot[j]
         eb = work.cross_edge[j]
         it = edge_item(geom, bodies, pairs, work, i)
-        allowed = planes_allow(geom, it, b_edge_hit(geom, it, eb))
+        eh = b_edge_hit(geom, it, eb)  # the kept pairs may not cross now (the count's all do)
+        allowed = eh.valid != 0 and planes_allow(geom, it, eh)
         q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
         if allowed:
             if q < cap:
@@ -494,12 +546,12 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.kernel
-def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), crossings: wp.array(dtype=wp.int32),
+def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork,
                        halt: wp.array(dtype=wp.int32)):
     """Single thread, first in a contact pass: either = list_due or keep_due; this step's edge
-    family and vertex screen queue (`used` of the side it writes, [1] and [2]) and the queue of
-    crossing pairs (EdgeWork.crossing.n) emptied for the planes pass, the screen and the count,
-    which fill them with atomics (three memset nodes fewer per step).
+    family and vertex screen queue (`used` of the side it writes, [1] and [2]) emptied and the
+    queue of crossing pairs set back to the kept ones (EdgeWork.kept), for the planes pass, the
+    screen and the count, which fill them with atomics (three memset nodes fewer per step).
     While halt[0] != 0 (a captured block's step after the skin trigger) the pass does nothing:
     either = 0, and its kernels return at once."""
     if halt[0] != 0:
@@ -508,7 +560,7 @@ def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), crossin
     flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
     used[1] = 0
     used[2] = 0
-    crossings[0] = 0
+    work.crossing.n[0] = work.kept[0]
 
 
 @wp.kernel

@@ -104,18 +104,21 @@ def test_kept_list_gives_the_forces_of_a_fresh_one(device, margins):
     summation order (the kept list holds every sub-contact that touches, plus some that do not).
     Margins: one of 3 mm for all (half a grain's dilation radius; it lasts ~20 steps here), or
     per body, sized to last 100 steps at the body's speed, within [0.6 mm, skin/4] (the pair's
-    tests then use the mean of its two bodies' margins)."""
+    tests then use the mean of its two bodies' margins). The two take the two ways of testing the
+    edge pairs that may cross each step (contact_candidates.keep_pairs): kept as crossing pairs
+    ("one"), and left to the count ("per_body")."""
     options = dict(list_margin=3e-3, list_steps=0) if margins == "one" else dict(list_steps=100)
     sim = falling_pour(device, rebuild_interval=200, **options)
     c = sim.collision
     sim.run(int(0.25 / sim.dt))  # the lower layers have landed, the upper ones are falling onto them
     lists0, steps0 = int(c.lists_made.numpy()[0]), sim.steps_done
-    checked = 0
+    checked, modes = 0, []
     for _ in range(12):
         sim.run(23)
         c.update_pairs(sim.state, sim.bodies, conditional_rebuild=False)  # the next step's checks
         if c.list_due.numpy()[0] or c.cond.numpy()[0]:
             continue
+        modes.append("kept" if int(c.edge_work.kept.numpy()[0]) > 0 else "count")
         f_kept, t_kept = contact_forces(sim)
         f_new, t_new = contact_forces(sim, margin=0.0)
         scale_f, scale_t = np.abs(f_new).max(), np.abs(t_new).max()
@@ -129,8 +132,10 @@ def test_kept_list_gives_the_forces_of_a_fresh_one(device, margins):
     lists = int(c.lists_made.numpy()[0]) - lists0
     m = c.motion.margin.numpy()
     print(f"{checked} checks; {lists} lists in {steps} steps (margins {m.min():.1e} to {m.max():.1e} m)")
+    print("ways of testing the edge pairs at the checks:", modes)
     assert checked >= 6
     assert lists < steps / 3  # the lists are kept (else the comparison tests nothing)
+    assert ("kept" if margins == "one" else "count") in modes
     if margins == "per_body":  # the grains' margins differ (else it is the other case again)
         g = m[sim.model.body_kind == 0]
         print(f"grains at the least margin {(g == c.list_margin).sum()}, at the most {(g == c.list_margin_max).sum()}, of {g.size}")

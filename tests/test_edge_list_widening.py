@@ -1,6 +1,7 @@
-"""The kept crossing list (contact_candidates.count_edge_pairs) relies on narrow_phase.edges_may_cross:
-a pair of edges that edge_vs_edge finds crossing after a rigid motion of A's edge, of at most
-`shift` at each point and `turn` in direction, was accepted by edges_may_cross before it. Checked
+"""The edge pairs each step's count tests are listed with the sub-contact list
+(contact_candidates.list_may_cross) by narrow_phase.edges_may_cross: a pair of edges that
+edge_vs_edge finds crossing after a rigid motion of A's edge, of at most `shift` at each point and
+`turn` in direction, was accepted by edges_may_cross before it. Checked
 on random pairs placed about the edge of the crossing region, near-parallel ones included,
 against the exact test of the moved pair (float64, the same code the per-step planes pass runs)."""
 import numpy as np
