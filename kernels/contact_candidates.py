@@ -360,6 +360,36 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
         i += workers
 
 
+@wp.struct
+class QueuePlace:
+    """Where an item's crossing pairs go on in the queue: the next place and the queue's end."""
+
+    next: int
+    end: int
+
+
+@wp.func
+def queue_crossings(work: EdgeWork, errors: wp.array(dtype=wp.int32), counter: wp.array(dtype=wp.int32), i: int,
+                    bits: wp.uint64, n: int) -> QueuePlace:
+    """n crossing pairs of item i into work.crossing, their places taken from counter[0] (one
+    add_count per warp: every thread calls it): first those of `bits` (B's edges); the rest (the
+    count's edges past EDGE_BITS) from the place returned. Places past the capacity are flagged."""
+    out = QueuePlace()
+    q = add_count(counter, 0, n)
+    out.end = wp.min(q + n, work.cross_edge.shape[0])
+    if q + n > out.end:
+        wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
+    w = bit_walk(bits)
+    while w.rest != wp.uint64(0):
+        if q < out.end:
+            work.crossing.slot[q] = i
+            work.cross_edge[q] = w.index
+        q += 1
+        w = bit_walk_next(w)
+    out.next = q
+    return out
+
+
 @wp.func
 def keep_pairs(work: EdgeWork) -> bool:
     """Keep the pairs that may cross as crossing pairs (each step's planes pass tests them, a thread
@@ -384,18 +414,7 @@ def emit_edge_work(work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: in
         work.live.n[0] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         bits = work.may_cross[i]
-        n = set_bits(bits)
-        q = add_count(work.kept, 0, n)  # every thread: the warp adds once
-        end = wp.min(q + n, work.cross_edge.shape[0])
-        if q + n > end:
-            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
-        w = bit_walk(bits)
-        while w.rest != wp.uint64(0):
-            if q < end:
-                work.crossing.slot[q] = i
-                work.cross_edge[q] = w.index
-            q += 1
-            w = bit_walk_next(w)
+        queue_crossings(work, errors, work.kept, i, bits, set_bits(bits))
         i += workers
 
 
@@ -437,20 +456,11 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         for eb in range(EDGE_BITS, neb):
             if far_crossing(geom, it, eb):
                 n += 1
-        q = add_count(work.crossing.n, 0, n)  # every thread: the warp adds once
-        end = wp.min(q + n, work.cross_edge.shape[0])
-        if q + n > end:
-            wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_WORK_BIT)
-        w = bit_walk(bits)
-        while w.rest != wp.uint64(0):
-            if q < end:
-                work.crossing.slot[q] = i
-                work.cross_edge[q] = w.index
-            q += 1
-            w = bit_walk_next(w)
+        place = queue_crossings(work, errors, work.crossing.n, i, bits, n)
+        q = place.next
         for eb in range(EDGE_BITS, neb):
             if far_crossing(geom, it, eb):
-                if q < end:
+                if q < place.end:
                     work.crossing.slot[q] = i
                     work.cross_edge[q] = eb
                 q += 1
