@@ -40,8 +40,10 @@ def wave_threads_per_sm(registers: int) -> int:
 def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
     """ptxas -v of one PTX file: one dict per entry function."""
     text = ptx.read_bytes().replace(b"\0", b"").decode()
-    # NVRTC may emit a newer PTX ISA than the local ptxas knows; the kernels use no newer features
-    text = re.sub(r"^\.version \d+\.\d+", ".version 8.0", text, count=1, flags=re.M)
+    # NVRTC may emit a newer PTX ISA than the local ptxas knows (Warp 1.19's: 9.4); the kernels use
+    # no newer features. 9.0 is CUDA 13.0's; at 8.0 a kernel's parameters were held to 4,352 bytes,
+    # which the planes pass's structs passed on 2026-12-14 (4,420; the limit is 32,764 since PTX 8.1)
+    text = re.sub(r"^\.version \d+\.\d+", ".version 9.0", text, count=1, flags=re.M)
     with tempfile.TemporaryDirectory() as tmp:
         src = Path(tmp) / "k.ptx"
         src.write_text(text)

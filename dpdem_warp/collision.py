@@ -12,9 +12,9 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs, emit_edge_work,
-                                         keep_vertex_list, list_may_cross, list_sub_contacts, planes_edge_pairs,
-                                         screen_vertex_entries)
+from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs,
+                                         emit_edge_work, keep_vertex_list, list_may_cross, list_sub_contacts,
+                                         planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -133,12 +133,13 @@ class CollisionPipeline:
         # the kept pairs that may cross are at most twice the items (contact_candidates.keep_pairs)
         self.edge_work.cross_edge = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
         self.edge_work.may_cross = wp.zeros(e_cap, dtype=wp.uint64, device=dev)
-        self.edge_work.tally = wp.zeros(4, dtype=wp.int32, device=dev)
         self.edge_work.kept = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.live = SlotList()
         self.edge_work.live.slot = wp.zeros(e_cap, dtype=wp.int32, device=dev)
         self.edge_work.live.n = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.edge_work.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
+        self.edge_listing = EdgeListing()
+        self.edge_listing.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
+        self.edge_listing.tally = wp.zeros(4, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.crossing = SlotList()
         self.edge_work.crossing.slot = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
@@ -277,13 +278,14 @@ class CollisionPipeline:
         pairs = self.model.n_bodies * self.M
         self._launch(cull_pairs, pairs, [geom, bodies, self.pairs, self.listed, margins, h_out, self.touching])
         self._launch(list_sub_contacts, pairs, [geom, bodies, self.pairs, self.touching, margins, h_out,
-                                               self.edge_work, self.errors, self.flags])
+                                               self.edge_work, self.edge_listing, self.errors, self.flags])
         work = self.edge_work
         work.live.n.zero_()
-        work.tally.zero_()
+        self.edge_listing.tally.zero_()
         work.kept.zero_()
-        self._launch(list_may_cross, work.slot.shape[0], [geom, bodies, self.pairs, work, self.motion])
-        self._launch(emit_edge_work, work.slot.shape[0], [work, self.errors])
+        self._launch(list_may_cross, work.slot.shape[0],
+                     [geom, bodies, self.pairs, work, self.edge_listing, self.motion])
+        self._launch(emit_edge_work, work.slot.shape[0], [work, self.edge_listing, self.errors])
         wp.copy(work.crossing.n, work.kept)  # this step's queue too (begin_contact_pass set the old count)
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)

@@ -107,24 +107,32 @@ def write_entry(hist: History, e: int, slot: int, k: int):
 class EdgeWork:
     """Work lists of the edge-pair tests: one item per (pair, candidate edge of A), so that the
     edge_vs_edge tests of a pair are spread over threads, and one entry per crossing (item, edge
-    of B), so that the planes tests are too. Per pair slot, near_b holds the candidate edges of
-    B (bits, edges < EDGE_BITS); per item, may_cross holds those of them that may cross it while
-    the list is kept, and `live` the items that have any."""
+    of B), so that the planes tests are too. Per item, may_cross holds B's edges that may cross
+    it while the list is kept, and `live` the items that have any (EdgeListing holds what only
+    the listing reads: the per-step kernels take this struct, whose parameters stay within 4 KB)."""
 
     slot: wp.array(dtype=wp.int32)  # per item: its pair slot
     edge: wp.array(dtype=wp.int32)  # per item: the edge ea of A
-    near_b: wp.array(dtype=wp.uint64)  # per pair slot: candidate edges of B
     n: wp.array(dtype=wp.int32)  # [1] items listed this step (zeroed before the listing)
     # per item: B's edges eb < EDGE_BITS that may cross A's edge while the list is kept
     may_cross: wp.array(dtype=wp.uint64)
-    # [3] at the listing: edge pairs that may cross, items with any (live), edge pairs crossing then
-    tally: wp.array(dtype=wp.int32)
     live: SlotList  # the live items the count tests each step (`slot`: item indices; none when kept)
     # per crossing pair: its item (`slot` holds item indices); [0, kept[0]) the kept pairs that may
     # cross, then this step's crossings from the count (n set to kept[0] by begin_contact_pass)
     crossing: SlotList
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
     kept: wp.array(dtype=wp.int32)  # [1] pairs that may cross kept as crossing pairs (0: the count tests them)
+
+
+@wp.struct
+class EdgeListing:
+    """What the listing of the edge pairs keeps to itself: per pair slot B's candidate edges (bits,
+    edges < EDGE_BITS), and the tally from which emit_edge_work chooses how each step tests them
+    ([4]: pairs that may cross, live items, pairs crossing at the listing, pairs past EDGE_BITS
+    that may cross)."""
+
+    near_b: wp.array(dtype=wp.uint64)
+    tally: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -150,9 +158,9 @@ def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, re
 
 @wp.func
 def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
-              hist: History, work: EdgeWork, errors: wp.array(dtype=wp.int32)):
+              hist: History, work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=wp.int32)):
     """One pair: its vertex candidates into the pool, its candidate edges of A into the edge-pair
-    work list (items), those of B into work.near_b; every test is a distance test widened by the
+    work list (items), those of B into listing.near_b; every test is a distance test widened by the
     pair's margin (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while
     no point of either body moved half its own margin."""
     p = pair_pose(bodies, pairs, slot)
@@ -173,7 +181,7 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
         if (ob.edges & bit) == wp.uint64(0) and edge_in_reach(geom, sb, eb, p.fr.t_ab, reach_a):
             bits_b = bits_b | bit
         bit = bit << wp.uint64(1)
-    work.near_b[slot] = bits_b
+    listing.near_b[slot] = bits_b
     bits_a = wp.uint64(0)
     n_a = int(0)
     if bits_b != wp.uint64(0) or geom.edge_count[sb] > EDGE_BITS:  # else no edge pair: no items
@@ -331,29 +339,29 @@ def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
 
 
 @wp.kernel(cuda_max_registers=64)
-def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, motion: Motion,
-                   workers: int):
+def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, listing: EdgeListing,
+                   motion: Motion, workers: int):
     """As the sub-contact list is made, after list_sub_contacts: per item of the edge-pair work
     list, the candidate edges of B that may cross A's edge while the list is kept (may_cross_bits,
     widened by a_edge_motion) into work.may_cross, the items with any (or with edges past
-    EDGE_BITS that may) into work.live (n zeroed before), and the tally (zeroed before) from
+    EDGE_BITS that may) into work.live (n zeroed before), and listing.tally (zeroed before) from
     which emit_edge_work chooses how each step tests them: pairs that may cross, live items,
     pairs crossing at this pose, and pairs past EDGE_BITS that may cross."""
     i = wp.tid()
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         m = a_edge_motion(motion, it)
-        bits = may_cross_bits(geom, it, work.near_b[it.slot], m)
+        bits = may_cross_bits(geom, it, listing.near_b[it.slot], m)
         work.may_cross[i] = bits
         far = int(0)
         for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):
             if far_may_cross(geom, it, eb, m):
                 far += 1
         n = set_bits(bits) + far
-        add_count(work.tally, 0, n)  # every thread: the warp adds once
-        add_count(work.tally, 1, wp.where(n > 0, 1, 0))
-        add_count(work.tally, 2, set_bits(crossing_bits(geom, it, bits)))
-        add_count(work.tally, 3, far)
+        add_count(listing.tally, 0, n)  # every thread: the warp adds once
+        add_count(listing.tally, 1, wp.where(n > 0, 1, 0))
+        add_count(listing.tally, 2, set_bits(crossing_bits(geom, it, bits)))
+        add_count(listing.tally, 3, far)
         k = add_count(work.live.n, 0, wp.where(n > 0, 1, 0))
         if n > 0:
             work.live.slot[k] = i
@@ -391,7 +399,7 @@ def queue_crossings(work: EdgeWork, errors: wp.array(dtype=wp.int32), counter: w
 
 
 @wp.func
-def keep_pairs(work: EdgeWork) -> bool:
+def keep_pairs(listing: EdgeListing) -> bool:
     """Keep the pairs that may cross as crossing pairs (each step's planes pass tests them, a thread
     each: no count) when there are no more of them than the count's threads and its crossings
     would be (a thread each, a pose each), and none is past EDGE_BITS; else each step's count
@@ -399,15 +407,15 @@ def keep_pairs(work: EdgeWork) -> bool:
     items, 7.12 crossing) ran 10,202 steps/s with the pairs kept against 9,429 with the count; the
     1e6-cell hex sheet (at 1e4 cells 36,728 pairs, 12,234 live items, 3,099 crossing: side-by-side
     cells' parallel edges and edges meeting at corners) 1.68 ms per step kept against 1.50."""
-    return work.tally[3] == 0 and work.tally[0] <= work.tally[1] + work.tally[2]
+    return listing.tally[3] == 0 and listing.tally[0] <= listing.tally[1] + listing.tally[2]
 
 
 @wp.kernel
-def emit_edge_work(work: EdgeWork, errors: wp.array(dtype=wp.int32), workers: int):
+def emit_edge_work(work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=wp.int32), workers: int):
     """After list_may_cross, if keep_pairs: each item's pairs that may cross into the crossing queue
     (work.kept, zeroed before, counts them), and no live item for the count (thread 0); else
     nothing (kept stays 0). Pairs past the queue's capacity are flagged as the work list's."""
-    if not keep_pairs(work):
+    if not keep_pairs(listing):
         return
     i = wp.tid()
     if i == 0:
@@ -505,7 +513,7 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
 
 @wp.kernel
 def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList,
-                      margins: wp.array(dtype=wp.float64), hist: History, work: EdgeWork,
+                      margins: wp.array(dtype=wp.float64), hist: History, work: EdgeWork, listing: EdgeListing,
                       errors: wp.array(dtype=wp.int32), flags: ListFlags, workers: int):
     """Pairs kept by the cull (workers: as contact.vertex_contact_forces): vertex candidates into
     this step's list (hist.used zeroed before), candidate edges into the edge-pair work list
@@ -517,7 +525,7 @@ def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touc
         flags.keep_due[0] = 1
         flags.lists_made[0] = flags.lists_made[0] + 1
     while i < touching.n[0]:
-        list_pair(geom, bodies, pairs, touching.slot[i], margins, hist, work, errors)
+        list_pair(geom, bodies, pairs, touching.slot[i], margins, hist, work, listing, errors)
         i += workers
 
 
