@@ -6,25 +6,28 @@ whose two ends share an outside plane of A, edges out of the other body's boundi
 pairs whose closest points are not interior to both edges (edge_vs_edge) or lie outside face
 planes as planes_allow states: the exact pre-tests of contact.edge_sub_contact.
 
-Four launches, so that no thread loops over all edge pairs of a pair (on a GPU the
+Five launches, so that no thread loops over all edge pairs of a pair (on a GPU the
 pair-per-thread loop was the slowest part of the step): list_sub_contacts (thread per pair: vertex
 candidates, candidate edges of both bodies, one work item per candidate edge of A),
 list_may_cross (thread per item: its candidate edges of B that may cross it while the list is
-kept), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing pairs
-queued) and planes_edge_pairs (thread per crossing pair, about 1 in 8 candidates: planes_allow;
-a pass takes the next entry of the pool's edge family, is linked into its pair's list there and
-finds its spring of last step along the pair's list of last step). A pair's vertex entries are
-contiguous; its edge entries are a list (contact.History.e_head, e_next), so that no pass over
-the pairs has to place them: before, the planes pass tallied each pair's passes, a reserve pass
-gave each pair a range from its tally and a write pass put the passes there.
+kept), emit_edge_work (how each step tests those: kept as crossing pairs, or left to the count;
+keep_pairs), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing
+pairs queued after the kept ones) and planes_edge_pairs (thread per crossing pair: edge_vs_edge
+and planes_allow; a pass takes the next entry of the pool's edge family, is linked into its
+pair's list there and finds its spring of last step along the pair's list of last step). A
+pair's vertex entries are contiguous; its edge entries are a list (contact.History.e_head,
+e_next), so that no pass over the pairs has to place them: before, the planes pass tallied each
+pair's passes, a reserve pass gave each pair a range from its tally and a write pass put the
+passes there.
 
-list_sub_contacts and list_may_cross run only when the list is made
+list_sub_contacts, list_may_cross and emit_edge_work run only when the list is made
 (collision.CollisionPipeline.list_contacts): the distance tests widened by the pair's list
 margin, the interior test of the edge pairs (edges_may_cross) by how far A's edges may move in
 B's frame before the list is made again (a_edge_motion); keep_vertex_list then copies the vertex
-family to the other side of the history buffer. Every step runs the count and the planes pass
-(exact tests) and screen_vertex_entries, which passes on the listed vertex sub-contacts within
-the gap of every face plane (and zeroes the pairs' stiffness sums for both force kernels)."""
+family to the other side of the history buffer. Every step runs the count (over no item when the
+pairs are kept), the planes pass (exact tests) and screen_vertex_entries, which passes on the
+listed vertex sub-contacts within the gap of every face plane (and zeroes the pairs' stiffness
+sums for both force kernels)."""
 import warp as wp
 
 from .accumulate import add_count
@@ -429,9 +432,10 @@ def emit_edge_work(work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=
 @wp.kernel(cuda_max_registers=64)
 def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork,
                      errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32), workers: int):
-    """Every step, the live items of the edge-pair work list (those that may cross, list_may_cross):
-    edge_vs_edge of A's edge against those edges of B; the crossing pairs go to work.crossing,
-    an item's together (its queue emptied by begin_contact_pass), for planes_edge_pairs. Run over
+    """Every step, the live items of the edge-pair work list (those that may cross, list_may_cross;
+    none when emit_edge_work kept the pairs): edge_vs_edge of A's edge against those edges of B;
+    the crossing pairs go to work.crossing after the kept ones, an item's together (the queue
+    set back to the kept ones by begin_contact_pass), for planes_edge_pairs. Run over
     every item and all of its candidate edges of B (8 times the tests that cross), this pass was
     the longest of the 1e4 pile's steps on the H100 (26 of 115 µs, 0aba2a2). Nothing while
     halt[0] != 0 (begin_contact_pass).
