@@ -13,8 +13,8 @@ from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs,
-                                         emit_edge_work, keep_vertex_list, list_may_cross, list_sub_contacts,
-                                         planes_edge_pairs, screen_vertex_entries)
+                                         emit_edge_work, finish_edge_listing, keep_vertex_list, list_may_cross,
+                                         list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -130,7 +130,7 @@ class CollisionPipeline:
         self.edge_work = EdgeWork()
         for name in ("slot", "edge"):
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
-        # the kept pairs that may cross are at most twice the items (contact_candidates.keep_pairs)
+        # the kept pairs that may cross fit it, or are not kept (contact_candidates.keep_pairs)
         self.edge_work.cross_edge = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
         self.edge_work.may_cross = wp.zeros(e_cap, dtype=wp.uint64, device=dev)
         self.edge_work.kept = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -139,7 +139,7 @@ class CollisionPipeline:
         self.edge_work.live.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_listing = EdgeListing()
         self.edge_listing.near_b = wp.zeros(n * self.M, dtype=wp.uint64, device=dev)
-        self.edge_listing.tally = wp.zeros(4, dtype=wp.int32, device=dev)
+        self.edge_listing.tally = wp.zeros(3, dtype=wp.int32, device=dev)
         self.edge_work.n = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.crossing = SlotList()
         self.edge_work.crossing.slot = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
@@ -265,7 +265,8 @@ class CollisionPipeline:
         """Make the sub-contact list (launches only): the bodies' list margins from their speeds,
         the cull and the candidate listing with them, into this step's side of the double buffer,
         the edge pairs that may cross while the list is kept (list_may_cross), kept as crossing
-        pairs or left to each step's count (emit_edge_work); the reference poses of the motion check."""
+        pairs or left to each step's count (emit_edge_work, finish_edge_listing); the reference
+        poses of the motion check."""
         geom = self.model.geometry
         h_out = self.hist[1 - self.parity]
         h_out.used.zero_()
@@ -286,7 +287,7 @@ class CollisionPipeline:
         self._launch(list_may_cross, work.slot.shape[0],
                      [geom, bodies, self.pairs, work, self.edge_listing, self.motion])
         self._launch(emit_edge_work, work.slot.shape[0], [work, self.edge_listing, self.errors])
-        wp.copy(work.crossing.n, work.kept)  # this step's queue too (begin_contact_pass set the old count)
+        wp.launch(finish_edge_listing, 1, [work], device=self.model.device)
         wp.copy(self.motion.x_list, bodies.x)
         wp.copy(self.motion.q_list, bodies.q)
 

@@ -236,7 +236,6 @@ class Simulator:
         out["contact/touching/slot"], out["contact/touching/n"] = c.touching.slot, c.touching.n
         for name in ("slot", "edge", "n", "may_cross"):
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
-        out["contact/edge_listing/near_b"] = c.edge_listing.near_b
         out["contact/edge_work/live_slot"], out["contact/edge_work/live_n"] = c.edge_work.live.slot, c.edge_work.live.n
         for name in ("cross_edge", "kept"):  # the kept pairs that may cross: crossing entries [0, kept)
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)

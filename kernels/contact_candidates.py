@@ -11,7 +11,7 @@ pair-per-thread loop was the slowest part of the step): list_sub_contacts (threa
 candidates, candidate edges of both bodies, one work item per candidate edge of A),
 list_may_cross (thread per item: its candidate edges of B that may cross it while the list is
 kept), emit_edge_work (how each step tests those: kept as crossing pairs, or left to the count;
-keep_pairs), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing
+keep_pairs; then finish_edge_listing, one thread), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing
 pairs queued after the kept ones) and planes_edge_pairs (thread per crossing pair: edge_vs_edge
 and planes_allow; a pass takes the next entry of the pool's edge family, is linked into its
 pair's list there and finds its spring of last step along the pair's list of last step). A
@@ -130,9 +130,9 @@ class EdgeWork:
 @wp.struct
 class EdgeListing:
     """What the listing of the edge pairs keeps to itself: per pair slot B's candidate edges (bits,
-    edges < EDGE_BITS), and the tally from which emit_edge_work chooses how each step tests them
-    ([4]: pairs that may cross, live items, pairs crossing at the listing, pairs past EDGE_BITS
-    that may cross)."""
+    edges < EDGE_BITS), and the tally from which keep_pairs chooses how each step tests them ([3]:
+    pairs that may cross, pairs crossing at the listing, pairs past EDGE_BITS that may cross; the
+    live items are counted by work.live.n)."""
 
     near_b: wp.array(dtype=wp.uint64)
     tally: wp.array(dtype=wp.int32)
@@ -309,13 +309,19 @@ def may_cross_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: Edge
 
 
 @wp.func
-def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
-    """Edge eb >= EDGE_BITS of B (no candidate bit) may come within A's bounding reach and cross
-    A's edge, with A moved as m allows."""
+def far_in_reach(geom: ShapeGeometry, it: EdgeItem, eb: int, widening: wp.float64) -> bool:
+    """Edge eb >= EDGE_BITS of B (no candidate bit) within A's bounding reach plus widening [m]."""
     sa = it.p.sa
-    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb]) + m.shift
+    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb]) + widening
+    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a)
+
+
+@wp.func
+def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
+    """Edge eb >= EDGE_BITS of B may come within A's bounding reach and cross A's edge, with A
+    moved as m allows."""
     e = geom.edge_start[it.p.sb] + eb
-    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and edges_may_cross(
+    return far_in_reach(geom, it, eb, m.shift) and edges_may_cross(
         it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn)
 
 
@@ -335,10 +341,8 @@ def crossing_bits(geom: ShapeGeometry, it: EdgeItem, bits: wp.uint64) -> wp.uint
 
 @wp.func
 def far_crossing(geom: ShapeGeometry, it: EdgeItem, eb: int) -> bool:
-    """Edge eb >= EDGE_BITS of B (no candidate bit): within A's bounding reach and crossing A's edge."""
-    sa = it.p.sa
-    reach_a = bounding_reach(geom, sa, geom.radius[sa] + geom.radius[it.p.sb])
-    return edge_in_reach(geom, it.p.sb, eb, it.p.fr.t_ab, reach_a) and b_edge_hit(geom, it, eb).valid != 0
+    """Edge eb >= EDGE_BITS of B: within A's bounding reach and crossing A's edge."""
+    return far_in_reach(geom, it, eb, F0) and b_edge_hit(geom, it, eb).valid != 0
 
 
 @wp.kernel(cuda_max_registers=64)
@@ -348,8 +352,7 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
     list, the candidate edges of B that may cross A's edge while the list is kept (may_cross_bits,
     widened by a_edge_motion) into work.may_cross, the items with any (or with edges past
     EDGE_BITS that may) into work.live (n zeroed before), and listing.tally (zeroed before) from
-    which emit_edge_work chooses how each step tests them: pairs that may cross, live items,
-    pairs crossing at this pose, and pairs past EDGE_BITS that may cross."""
+    which keep_pairs chooses how each step tests them."""
     i = wp.tid()
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
@@ -362,9 +365,8 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
                 far += 1
         n = set_bits(bits) + far
         add_count(listing.tally, 0, n)  # every thread: the warp adds once
-        add_count(listing.tally, 1, wp.where(n > 0, 1, 0))
-        add_count(listing.tally, 2, set_bits(crossing_bits(geom, it, bits)))
-        add_count(listing.tally, 3, far)
+        add_count(listing.tally, 1, set_bits(crossing_bits(geom, it, bits)))
+        add_count(listing.tally, 2, far)
         k = add_count(work.live.n, 0, wp.where(n > 0, 1, 0))
         if n > 0:
             work.live.slot[k] = i
@@ -402,31 +404,40 @@ def queue_crossings(work: EdgeWork, errors: wp.array(dtype=wp.int32), counter: w
 
 
 @wp.func
-def keep_pairs(listing: EdgeListing) -> bool:
+def keep_pairs(work: EdgeWork, listing: EdgeListing) -> bool:
     """Keep the pairs that may cross as crossing pairs (each step's planes pass tests them, a thread
     each: no count) when there are no more of them than the count's threads and its crossings
-    would be (a thread each, a pose each), and none is past EDGE_BITS; else each step's count
-    tests the live items. H100, same call: the 1e4 pile (9.15 pairs per body may cross, 6.55 live
+    would be (a thread each, a pose each), none is past EDGE_BITS and they fit the crossing
+    queue; else each step's count tests the live items. H100, same call: the 1e4 pile (9.15 pairs per body may cross, 6.55 live
     items, 7.12 crossing) ran 10,202 steps/s with the pairs kept against 9,429 with the count; the
     1e6-cell hex sheet (at 1e4 cells 36,728 pairs, 12,234 live items, 3,099 crossing: side-by-side
     cells' parallel edges and edges meeting at corners) 1.68 ms per step kept against 1.50."""
-    return listing.tally[3] == 0 and listing.tally[0] <= listing.tally[1] + listing.tally[2]
+    n = listing.tally[0]
+    return listing.tally[2] == 0 and n <= work.live.n[0] + listing.tally[1] and n <= work.cross_edge.shape[0]
 
 
 @wp.kernel
 def emit_edge_work(work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=wp.int32), workers: int):
     """After list_may_cross, if keep_pairs: each item's pairs that may cross into the crossing queue
-    (work.kept, zeroed before, counts them), and no live item for the count (thread 0); else
-    nothing (kept stays 0). Pairs past the queue's capacity are flagged as the work list's."""
-    if not keep_pairs(listing):
+    (work.kept, zeroed before, counts them); else nothing (kept stays 0). finish_edge_listing
+    follows."""
+    if not keep_pairs(work, listing):
         return
     i = wp.tid()
-    if i == 0:
-        work.live.n[0] = 0
     while i < wp.min(work.n[0], work.slot.shape[0]):
         bits = work.may_cross[i]
         queue_crossings(work, errors, work.kept, i, bits, set_bits(bits))
         i += workers
+
+
+@wp.kernel
+def finish_edge_listing(work: EdgeWork):
+    """Single thread, last in the listing: the crossing queue starts as the kept pairs (this step's
+    too: begin_contact_pass ran before the listing), and the count gets no live item when they
+    are kept (emit_edge_work)."""
+    work.crossing.n[0] = work.kept[0]
+    if work.kept[0] > 0:
+        work.live.n[0] = 0
 
 
 @wp.kernel(cuda_max_registers=64)
