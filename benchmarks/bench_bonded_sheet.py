@@ -34,7 +34,6 @@ from dpdem_warp.bonds import BondMaterial, BondSet
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.ice_sheet import add_sheet
 from dpdem_warp.kernels.bond import DEFAULT_PRECISION, PRECISIONS
-from dpdem_warp.kernels.integration import advance_step
 from dpdem_warp.materials import Material
 from dpdem_warp.sheet import hex_sheet, square_sheet
 from dpdem_warp.simulator import Simulator
@@ -155,8 +154,6 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
 
         bodies = sim.bodies
         split = {}
-        split["zero_forces"] = run_phase(lambda: (state.f.zero_(), state.t.zero_()))
-        split["broad_phase_check"] = run_phase(lambda: sim.collision.update_pairs(state, bodies, conditional_rebuild=False))
         split["contact"] = run_phase(lambda: sim.collision.contact(bodies, sim.law))
         cuda = wp.get_device(dev).is_cuda
         if cuda:  # the contact phase per kernel (steps that keep their list), from CUDA events [s per step]
@@ -168,13 +165,7 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
             c.list_due.fill_(1)
         split["bonds"] = run_phase(lambda: phase.apply(sim))
 
-        halt = [c.never] if hasattr(c, "never") else []  # the kernels' halt flag (since 2026-12-14)
-
-        def integrate():
-            sim.integrate()
-            wp.launch(advance_step, 1, [sim.step_counter] + halt, device=dev)
-
-        split["integrate"] = run_phase(integrate)
+        split["integrate"] = run_phase(sim.integrate)  # with the motion check
         split["rebuild_pairs"] = timed(lambda: sim.collision.rebuild(state, bodies), 3, dev)
         out["split_s"] = split
         out["bond_phase_alone"] = dict(step_s=split["bonds"], element_steps_per_s=n_el / split["bonds"],
@@ -233,7 +224,7 @@ def main(argv=None):
     print()
     hdr = f"{'order':7s} {'precision':9s} {'elements':>9s} {'step [ms]':>10s} {'el-steps/s':>11s} {'pt-steps/s':>11s} " \
           f"{'bonds-only el/s':>15s} " + " ".join(f"{k:>10s}" for k in
-                                                  ("zero", "pairchk", "contact", "list*", "bonds", "integr",
+                                                  ("contact", "list*", "bonds", "integr",
                                                    "rebuild*")) + f" {'lists/step':>10s}"
     print(hdr)
     for r in results:
@@ -242,7 +233,7 @@ def main(argv=None):
                 f"{r['bond_point_steps_per_s']:11.3e} "
                 f"{r.get('bond_phase_alone', {}).get('element_steps_per_s', float('nan')):15.3e} ")
         line += " ".join(f"{sp.get(k, float('nan')) * 1e3:10.4f}" for k in
-                         ("zero_forces", "broad_phase_check", "contact", "list", "bonds", "integrate", "rebuild_pairs"))
+                         ("contact", "list", "bonds", "integrate", "rebuild_pairs"))
         print(line + f" {r.get('lists_per_step', 1.0):10.3f}")
     print("phase columns: ms per step (list*: one sub-contact listing, done at each rebuild or when a body moved half "
           "the list margin; rebuild*: one pair-list rebuild, done every 20 steps or on a skin trigger)")

@@ -13,7 +13,7 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
   body used up half the list margin);
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
   forces of a step that keeps its sub-contact list, making that list (`phase_list_s`),
-  integration, bookkeeping (force zeroing and the motion check); on CUDA also both per kernel
+  integration (with the motion check; the pass zeroes the forces); on CUDA also both per kernel
   (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
@@ -128,13 +128,6 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
         for _ in range(reps):
             sim.integrate()
     res["phase_integrate_s"] = timed(integrate, repeats, device) / reps
-
-    def bookkeeping():  # the motion check may raise the rebuild flag: the next direct step rebuilds
-        for _ in range(reps):
-            state.f.zero_()
-            state.t.zero_()
-            c.update_pairs(state, sim.bodies, conditional_rebuild=False)
-    res["phase_bookkeeping_s"] = timed(bookkeeping, repeats, device) / reps
     sim.check()
     res["body_steps_per_s"] = model.n_bodies / res["step_graph_s"]
     res["steps_per_s"] = 1.0 / res["step_graph_s"]
@@ -185,12 +178,12 @@ def main() -> None:
             json.dump(dict(info=info, results=rows), f, indent=1)
     print(f"\npour benchmark on {dev.name} ({args.device}), Warp {wp.__version__}, float64, medians of {args.repeats}")
     print(f"{'bodies':>9} {'body-steps/s':>13} {'steps/s':>9} {'graph/direct':>12} {'rebuild':>9} {'contact':>9} "
-          f"{'list':>9} {'lists/step':>10} {'integrate':>9} {'other':>9} {'touch/body':>10}  (phase times per call, ms)")
+          f"{'list':>9} {'lists/step':>10} {'integrate':>9} {'touch/body':>10}  (phase times per call, ms)")
     for r in rows:
         print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['graph_speedup_vs_direct']:>12.2f} "
               f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} "
               f"{1e3 * r.get('phase_list_s', 0.0):>9.3f} {r.get('lists_per_step', 1.0):>10.3f} "
-              f"{1e3 * r['phase_integrate_s']:>9.3f} {1e3 * r['phase_bookkeeping_s']:>9.3f} "
+              f"{1e3 * r['phase_integrate_s']:>9.3f} "
               f"{r['touching_pairs_per_body']:>10.2f}")
         for key in ("contact_kernels_s", "list_kernels_s"):
             for name, t in r.get(key, {}).items():

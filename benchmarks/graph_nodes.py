@@ -42,7 +42,6 @@ import warp as wp
 
 from bench_pour import build, timed
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
-from dpdem_warp.kernels.integration import advance_step, clear_wrenches
 from dpdem_warp.launching import wave
 from dpdem_warp.simulator import Simulator
 from pile_tile import REFERENCE_SPEED
@@ -75,14 +74,8 @@ def step_parts(dev, steps: int, repeats: int) -> dict:
     out["contact pass"] = time_graph(lambda: [c.contact(sim.bodies, sim.law) for _ in range(even)], repeats,
                                      dev) / even
 
-    halt = [c.never] if hasattr(c, "never") else []  # the kernels' halt flag (since 2026-12-14)
-
-    def rest():
-        c.update_pairs(state, sim.bodies, conditional_rebuild=False)
-        wp.launch(clear_wrenches, model.n_bodies, [state.f, state.t] + halt, device=dev)
-        sim.integrate()
-        wp.launch(advance_step, 1, [sim.step_counter] + halt, device=dev)
-    out["rest of the step"] = time_graph(lambda: [rest() for _ in range(steps)], repeats, dev) / steps
+    # the rest of a step: the integration with the motion check (the forces are zeroed in the pass)
+    out["rest of the step"] = time_graph(lambda: [sim.integrate() for _ in range(steps)], repeats, dev) / steps
     return out
 
 

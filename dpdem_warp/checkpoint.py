@@ -31,10 +31,13 @@ import numpy as np
 import warp as wp
 
 FORMAT = "dpdem_warp.checkpoint"
-FORMAT_VERSION = 5  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
+FORMAT_VERSION = 6  # 2: the edge-pair work list held each pair's item range (contact/edge_work/item_*);
 # 3: it does not (the pair's tally that replaced it is zero between steps, so it is not stored);
 # 4: a pair's edge entries are a list (contact/history*/e_head, e_next), not a range (e_start, e_count);
 # 5: the kept sub-contact list has the edge pairs that may cross (contact/edge_work/may_cross, live_*, kept, ...)
+# 6: the step counter holds the step in progress and the steps done (solver/step_counter [2]), and
+#    the motion check's flags are stored (contact/rebuild, contact/skin_used): the last step's
+#    integration raised them
 
 
 class CheckpointError(RuntimeError):

@@ -12,11 +12,11 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, begin_contact_pass, count_edge_pairs,
+from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepStart, begin_step, count_edge_pairs,
                                          emit_edge_work, finish_edge_listing, keep_vertex_list, list_may_cross,
                                          list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
-from .launching import launch_loop, wave
+from .launching import launch_loop, loop_workers, wave
 
 
 class CollisionPipeline:
@@ -162,9 +162,13 @@ class CollisionPipeline:
         self.flags.keep_due = wp.zeros(1, dtype=wp.int32, device=dev)  # copy last step's list into this step's side
         self.flags.either = wp.zeros(1, dtype=wp.int32, device=dev)
         self.steps_since = wp.zeros(1, dtype=wp.int32, device=dev)
-        self.cond = wp.zeros(1, dtype=wp.int32, device=dev)
+        self.cond = wp.zeros(1, dtype=wp.int32, device=dev)  # rebuild the pair list (Motion.rebuild)
+        self.motion.rebuild, self.motion.steps_since, self.motion.interval = self.cond, self.steps_since, self.interval
+        self.motion.list_due = self.list_due
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
         self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
+        self.start_workers = loop_workers(dev, n)  # begin_step: a thread per body on a GPU
+        self.pass_start = self.step_start(state.f, state.t, wp.zeros(2, dtype=wp.int32, device=dev))
         self.diagnostics_on = False
         self.diag = Diagnostics()
         self.diag.count = wp.zeros(1, dtype=wp.int32, device=dev)
@@ -223,7 +227,7 @@ class CollisionPipeline:
         wp.copy(self.motion.q_pairs, state.q)
         self.motion.skin_used.zero_()
         self.steps_since.zero_()
-        self.cond.zero_()  # raised by moved_too_far until a rebuild
+        self.cond.zero_()  # raised by the motion check (broad_phase.check_motion) until a rebuild
 
     def relist(self) -> None:
         """Rebuild the compact list of occupied slots from the pair list, bonded pairs left out
@@ -234,12 +238,14 @@ class CollisionPipeline:
                   device=self.model.device)
 
     def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
-        """Flag a rebuild (device-side) when the interval elapsed or a body moved more than skin/2,
-        and rebuild right away when conditional_rebuild (else the caller rebuilds on the flag);
-        flag a new sub-contact list when a body may have moved half the list margin."""
+        """The motion check of the poses as they are (broad_phase.moved_too_far): flag a rebuild
+        (device-side) when a body moved more than skin/2 and a new sub-contact list when a body
+        may have moved half the list margin; then rebuild right away when conditional_rebuild and
+        a rebuild is flagged (else the caller rebuilds on the flag). Each step's integration
+        checks the poses it writes and counts the steps toward the interval; this launch is for
+        where the host hands the run back to the device (simulator.Simulator)."""
         dev = self.model.device
-        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion, self.steps_since, self.interval,
-                                                           self.cond, self.list_due], device=dev)
+        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion], device=dev)
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
@@ -303,7 +309,15 @@ class CollisionPipeline:
         wp.capture_if(self.flags.keep_due, on_true=self._keep_list)
         wp.capture_if(self.list_due, on_true=lambda: self.list_contacts(bodies))
 
-    def contact(self, bodies, law, halt=None) -> None:
+    @staticmethod
+    def step_start(f, t, step) -> StepStart:
+        """What the contact pass's first kernel sets back (begin_step): forces and torques [N],
+        [N m] zeroed, the step counter ([2] int32) advanced."""
+        out = StepStart()
+        out.f, out.t, out.step = f, t, step
+        return out
+
+    def contact(self, bodies, law, halt=None, start: StepStart | None = None) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed crossing edge
         pairs exactly, screens the listed vertex sub-contacts and evaluates those that pass. On a
@@ -313,18 +327,21 @@ class CollisionPipeline:
         The listing and the keep of a list (its vertex family copied into the other side) sit in
         one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
         does neither pays for one node whose flag is down (5.0 µs on the H100,
-        benchmarks/graph_nodes.py) and a one-thread kernel (1.3 µs; it also empties the two
-        queues the pass fills, begin_contact_pass), where the keep in a
-        conditional node of its own after the pass cost a second 5.0 µs. An if-else node holding
-        the whole pass in each branch cost 12.5 µs (docs/model-notes.md).
+        benchmarks/graph_nodes.py), where the keep in a conditional node of its own after the
+        pass cost a second 5.0 µs. An if-else node holding the whole pass in each branch cost
+        12.5 µs (docs/model-notes.md). Before it, begin_step zeroes the bodies' forces and
+        torques, advances the step counter and empties the queues the pass fills.
         halt: a [1] int32 device flag; while it is up the pass does nothing (every kernel returns
-        at once: a captured block's step after the skin trigger, simulator.Simulator); None: never."""
+        at once: a captured block's step after the skin trigger, simulator.Simulator); None: never.
+        start: the forces to zero and the counter to advance (the simulator's step; None: the
+        bodies' forces and a counter of the pipeline's own, for a pass run alone)."""
         halt = self.never if halt is None else halt
+        start = self.pass_start if start is None else start
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        wp.launch(begin_contact_pass, 1, [self.flags, h_out.used, self.edge_work, halt],
-                  device=self.model.device)
+        launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, halt],
+                    self.model.device, self.start_workers)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch

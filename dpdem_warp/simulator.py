@@ -12,7 +12,7 @@ import warp as wp
 from .collision import CollisionPipeline
 from .kernels import contact as kc
 from .kernels.block_control import report_block
-from .kernels.integration import advance_step, clear_wrenches, integrate_bodies
+from .kernels.integration import integrate_bodies
 from .launching import launch_loop, loop_workers
 from .timestep import choose_time_step, contact_time_step
 
@@ -70,7 +70,10 @@ class Simulator:
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)
-        self.step_counter = wp.zeros(1, dtype=wp.int32, device=self.device)
+        # [0] the index of the step in progress (error reports, logs), [1] the steps done (a captured
+        # block's report); advanced by the step's first kernel (contact_candidates.begin_step)
+        self.step_counter = wp.zeros(2, dtype=wp.int32, device=self.device)
+        self.start = self.collision.step_start(state.f, state.t, self.step_counter)
         # one thread per body on a GPU: 8 blocks per SM looping over the bodies took 43 µs against
         # 37 µs at 1e4 and 1e5 bodies (H200, benchmarks/results/h200_0646957_vs_5f5be79.json)
         self.integrate_workers = loop_workers(self.device, model.n_bodies)
@@ -94,7 +97,8 @@ class Simulator:
         return self.steps_done * self.dt
 
     def _launch_step(self) -> None:
-        """One step, launched directly: a rebuild runs within it when the device flags one."""
+        """One step, launched directly: the motion check of the poses as they are first (they may
+        have been set from outside), and a rebuild within the step when the device flags one."""
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True)
         self._launch_forces_and_motion(self.collision.never)
 
@@ -104,24 +108,22 @@ class Simulator:
         of the rest of the block returns at once (their `halt` flag), and _run_block rebuilds
         and launches those steps directly (kernels/block_control.py). Ungated, the rebuild waits
         for the block's end."""
-        self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
         self._launch_forces_and_motion(self.collision.motion.skin_used if gated else self.collision.never)
 
     def _launch_forces_and_motion(self, halt) -> None:
         """The step's force phases and integration; none of them acts while halt[0] != 0. The
-        contact pass and the integration read the flag in their kernels; the extra phases, whose
-        kernels do not, sit in a conditional node on it when it can rise. Where a conditional
-        node held the whole step, its body running cost 9.1 µs against 1.3 for a kernel alone
-        (H100, benchmarks/graph_nodes.py, docs/model-notes.md)."""
-        s = self.state
-        wp.launch(clear_wrenches, self.model.n_bodies, [s.f, s.t, halt], device=self.device)
-        self.collision.contact(self.bodies, self.law, halt)
+        contact pass (whose first kernel zeroes the forces and advances the step counter) and the
+        integration (which checks the poses it writes against the lists' references) read the
+        flag in their kernels; the extra phases, whose kernels do not, sit in a conditional node
+        on it when it can rise. Where a conditional node held the whole step, its body running
+        cost 9.1 µs against 1.3 for a kernel alone (H100, benchmarks/graph_nodes.py,
+        docs/model-notes.md)."""
+        self.collision.contact(self.bodies, self.law, halt, self.start)
         if self.phases and halt is not self.collision.never:
             wp.capture_if(halt, on_false=self._apply_phases)
         else:
             self._apply_phases()
         self.integrate(halt)
-        wp.launch(advance_step, 1, [self.step_counter, halt], device=self.device)
 
     def _apply_phases(self) -> None:
         for p in self.phases:
@@ -132,7 +134,7 @@ class Simulator:
         halt: as _launch_forces_and_motion (None: always)."""
         launch_loop(integrate_bodies, self.model.n_bodies,
                     [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors,
-                     self.collision.never if halt is None else halt],
+                     self.collision.motion, self.collision.never if halt is None else halt],
                     self.device, self.integrate_workers)
 
     def step(self) -> None:
@@ -173,8 +175,11 @@ class Simulator:
         self.steps_done += self.block_steps
 
     def _capture_block(self, gated: bool):
-        """A block of steps as a graph (_launch_captured_step), the block's report last."""
+        """A block of steps as a graph (_launch_captured_step), the block's report last; first
+        the motion check of the poses the block starts from (each step's integration checks the
+        poses it writes)."""
         with wp.ScopedCapture(device=self.device) as cap:
+            self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
             for _ in range(self.block_steps):
                 self._launch_captured_step(gated)
             wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
@@ -241,6 +246,7 @@ class Simulator:
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
         out["contact/edge_work/crossing_slot"] = c.edge_work.crossing.slot
         out["contact/steps_since"] = c.steps_since
+        out["contact/rebuild"], out["contact/skin_used"] = c.cond, c.motion.skin_used  # raised as the last step integrated
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):
                 out.update({f"phase{k}/{n}": a for n, a in p.checkpoint_arrays().items()})

@@ -16,7 +16,7 @@ wp.set_module_options({"enable_backward": False})
 @wp.kernel
 def report_block(rebuild: wp.array(dtype=wp.int32), step: wp.array(dtype=wp.int32),
                  report: wp.array(dtype=wp.int32)):
-    """Single thread, last in a block: the rebuild flag and the step counter (the steps that
-    ran), for one read back."""
+    """Single thread, last in a block: the rebuild flag and the steps done (step[1],
+    contact_candidates.begin_step), for one read back."""
     report[0] = rebuild[0]
-    report[1] = step[0]
+    report[1] = step[1]

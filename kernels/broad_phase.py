@@ -37,19 +37,26 @@ class ContactHandover:
 
 @wp.struct
 class Motion:
-    """Reference poses of the two lists and what each may absorb: the pair list (rebuilt when a
-    body's COM moved half the skin; large bodies add bound × rotation angle) and the sub-contact
-    list (made again when any point of a body may have moved half its list margin)."""
+    """Reference poses of the two lists, what each may absorb, and the flags that ask for them
+    again: the pair list (rebuilt when a body's COM moved half the skin, large bodies adding
+    bound × rotation angle, or after `interval` steps) and the sub-contact list (made again when
+    any point of a body may have moved half its list margin). The flags are only raised by the
+    motion check (check_motion): the rebuild lowers `rebuild` and `skin_used`
+    (collision.CollisionPipeline.rebuild), the step after the listing lowers list_due."""
 
     x_pairs: wp.array(dtype=wp.vec3d)  # COM at the pair-list rebuild [m]
     q_pairs: wp.array(dtype=wp.quatd)
     large_bound: wp.array(dtype=wp.float64)  # bounding radius of large bodies, 0 for the others [m]
     half_skin: wp.float64  # [m]
     skin_used: wp.array(dtype=wp.int32)  # [1] 1 once a body moved past half_skin (zeroed at the rebuild)
+    rebuild: wp.array(dtype=wp.int32)  # [1] 1: rebuild the pair list (past half_skin, or the interval elapsed)
+    steps_since: wp.array(dtype=wp.int32)  # [1] steps integrated since the rebuild (count_step)
+    interval: int  # steps between rebuilds at most
     x_list: wp.array(dtype=wp.vec3d)  # COM when the sub-contact list was made [m]
     q_list: wp.array(dtype=wp.quatd)
     bound: wp.array(dtype=wp.float64)  # bounding radius of every body about its COM [m]
     margin: wp.array(dtype=wp.float64)  # list margin of every body, set when the list is made [m]
+    list_due: wp.array(dtype=wp.int32)  # [1] 1: make the sub-contact list at the next step
 
 
 @wp.func
@@ -59,31 +66,41 @@ def rotation_angle(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
     return wp.float64(2.0) * wp.acos(wp.min(wp.abs(dq[3]), wp.float64(1.0)))
 
 
-@wp.kernel
-def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion,
-                  steps_since: wp.array(dtype=wp.int32), interval: int, rebuild: wp.array(dtype=wp.int32),
-                  list_due: wp.array(dtype=wp.int32)):
-    """Thread per body, first in a step: ask for a pair-list rebuild if it moved more than half
-    the skin since the last one (small bodies by bounding sphere, rotation-free; large ones add
+@wp.func
+def check_motion(m: Motion, i: int, x: wp.vec3d, q: wp.quatd):
+    """Body i at COM x, orientation q: ask for a pair-list rebuild if it moved more than half the
+    skin since the last one (small bodies by bounding sphere, rotation-free; large ones add
     bound × angle), and for a new sub-contact list if a point of it may have moved more than half
-    its list margin (COM displacement + bound × angle bounds every point's). Thread 0 also counts
-    the steps since the rebuild and asks for one when they reach the interval. The flags are only
-    raised here: the rebuild lowers `rebuild` (collision.CollisionPipeline.rebuild), the step
-    after the listing lowers list_due."""
-    i = wp.tid()
-    if i == 0:
-        steps_since[0] = steps_since[0] + 1
-        if steps_since[0] >= interval:
-            rebuild[0] = 1
-    d = wp.length(x[i] - m.x_pairs[i])
+    its list margin (COM displacement + bound × angle bounds every point's)."""
+    d = wp.length(x - m.x_pairs[i])
     rb = m.large_bound[i]
     if rb > F0:
-        d = d + rb * rotation_angle(q[i], m.q_pairs[i])
+        d = d + rb * rotation_angle(q, m.q_pairs[i])
     if d > m.half_skin:
-        rebuild[0] = 1
+        m.rebuild[0] = 1
         m.skin_used[0] = 1
-    if wp.length(x[i] - m.x_list[i]) + m.bound[i] * rotation_angle(q[i], m.q_list[i]) > HALF * m.margin[i]:
-        list_due[0] = 1
+    if wp.length(x - m.x_list[i]) + m.bound[i] * rotation_angle(q, m.q_list[i]) > HALF * m.margin[i]:
+        m.list_due[0] = 1
+
+
+@wp.func
+def count_step(m: Motion):
+    """One thread, as a step's bodies are integrated: the steps since the rebuild, and a rebuild
+    asked for when they reach the interval (the next step rebuilds first: a list serves
+    `interval` steps, the one made at the start as well)."""
+    m.steps_since[0] = m.steps_since[0] + 1
+    if m.steps_since[0] >= m.interval:
+        m.rebuild[0] = 1
+
+
+@wp.kernel
+def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion):
+    """Thread per body: the motion check of the poses as they are (check_motion). Each step's
+    integration checks the poses it writes (integration.integrate_bodies); this launch checks
+    them where the host hands the run back to the device (a direct step, the start of a captured
+    block), in case they were set from outside (a restart, a test, a user's script)."""
+    i = wp.tid()
+    check_motion(m, i, x[i], q[i])
 
 
 @wp.kernel

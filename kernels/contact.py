@@ -605,7 +605,7 @@ def entry_force_kernel(vertex: bool):
     @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")
     def entry_forces(geom: ShapeGeometry, bodies: Bodies, law: ContactLaw, pairs: PairList, hist_in: History,
                      hist_out: History, halt: wp.array(dtype=wp.int32), workers: int):
-        if halt[0] != 0:  # a captured block's step after the skin trigger (contact_candidates.begin_contact_pass)
+        if halt[0] != 0:  # a captured block's step after the skin trigger (contact_candidates.begin_step)
             return
         j = wp.tid()
         n = wp.min(hist_out.used[2], hist_out.v_cap)

@@ -121,7 +121,7 @@ class EdgeWork:
     may_cross: wp.array(dtype=wp.uint64)
     live: SlotList  # the live items the count tests each step (`slot`: item indices; none when kept)
     # per crossing pair: its item (`slot` holds item indices); [0, kept[0]) the kept pairs that may
-    # cross, then this step's crossings from the count (n set to kept[0] by begin_contact_pass)
+    # cross, then this step's crossings from the count (n set to kept[0] by begin_step)
     crossing: SlotList
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
     kept: wp.array(dtype=wp.int32)  # [1] pairs that may cross kept as crossing pairs (0: the count tests them)
@@ -433,7 +433,7 @@ def emit_edge_work(work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=
 @wp.kernel
 def finish_edge_listing(work: EdgeWork):
     """Single thread, last in the listing: the crossing queue starts as the kept pairs (this step's
-    too: begin_contact_pass ran before the listing), and the count gets no live item when they
+    too: begin_step ran before the listing), and the count gets no live item when they
     are kept (emit_edge_work)."""
     work.crossing.n[0] = work.kept[0]
     if work.kept[0] > 0:
@@ -446,10 +446,10 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
     """Every step, the live items of the edge-pair work list (those that may cross, list_may_cross;
     none when emit_edge_work kept the pairs): edge_vs_edge of A's edge against those edges of B;
     the crossing pairs go to work.crossing after the kept ones, an item's together (the queue
-    set back to the kept ones by begin_contact_pass), for planes_edge_pairs. Run over
+    set back to the kept ones by begin_step), for planes_edge_pairs. Run over
     every item and all of its candidate edges of B (8 times the tests that cross), this pass was
     the longest of the 1e4 pile's steps on the H100 (26 of 115 µs, 0aba2a2). Nothing while
-    halt[0] != 0 (begin_contact_pass).
+    halt[0] != 0 (begin_step).
     The planes test runs in its own pass, a thread per crossing pair: here, a GPU warp ran its
     face loops as long as its lane with the most crossings (the 1e4 pile's items have 0 to 5, 0.4
     on average: 18 % lane use), and the two passes together took 2.75 ms at 1e6 on the H100
@@ -496,12 +496,12 @@ def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work
                       workers: int):
     """Crossing pairs (the kept pairs that may cross, then the count's): edge_vs_edge and
     planes_allow at this step's poses; a pair that passes takes the next entry of this
-    step's edge family (hist_out.used[1], zeroed by begin_contact_pass), is pushed on its pair's
+    step's edge family (hist_out.used[1], zeroed by begin_step), is pushed on its pair's
     list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
     see contact.edge_contact_forces) and finds last step's entry of its feature
     (previous_edge_entry, for the force kernel's spring and hint). Entries past the family's
     capacity are flagged (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order
-    (items, then B's edge). Nothing while halt[0] != 0 (begin_contact_pass)."""
+    (items, then B's edge). Nothing while halt[0] != 0 (begin_step)."""
     if halt[0] != 0:
         return
     j = wp.tid()
@@ -557,7 +557,7 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2] is zeroed before.
     Also zeroes the stiffness sums of the pairs kept by the cull, which both force kernels add
     to, so that they wait for this launch alone (CollisionPipeline.contact). Nothing while
-    halt[0] != 0 (begin_contact_pass)."""
+    halt[0] != 0 (begin_step)."""
     if halt[0] != 0:
         return
     i = wp.tid()
@@ -578,22 +578,46 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
         j += workers
 
 
+@wp.struct
+class StepStart:
+    """What a step's first kernel (begin_step) sets back besides the contact pass's queues."""
+
+    f: wp.array(dtype=wp.vec3d)  # per body: force [N] (world), which the step's force phases add to
+    t: wp.array(dtype=wp.vec3d)  # per body: torque about the COM [N m] (world)
+    step: wp.array(dtype=wp.int32)  # [2]: [0] the index of the step in progress, [1] the steps done
+
+
 @wp.kernel
-def begin_contact_pass(flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork,
-                       halt: wp.array(dtype=wp.int32)):
-    """Single thread, first in a contact pass: either = list_due or keep_due; this step's edge
-    family and vertex screen queue (`used` of the side it writes, [1] and [2]) emptied and the
-    queue of crossing pairs set back to the kept ones (EdgeWork.kept), for the planes pass, the
-    screen and the count, which fill them with atomics (three memset nodes fewer per step).
-    While halt[0] != 0 (a captured block's step after the skin trigger) the pass does nothing:
-    either = 0, and its kernels return at once."""
+def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork,
+               halt: wp.array(dtype=wp.int32), workers: int):
+    """First in a step (`workers` threads over the bodies, launching.launch_loop): the bodies'
+    force and torque zeroed; thread 0 also advances the step counter (start.step: [0] = this
+    step's index, the steps done before it; [1] = the steps done with it), sets either =
+    list_due or keep_due (the motion check raised list_due as the last step's bodies were
+    integrated, or a direct step's check did, before this launch), and empties this step's edge
+    family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the queue
+    of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen and
+    the count, which fill them with atomics. One launch for what took a motion check, a force
+    zeroing, a pass start and a step counter before (four graph nodes per step).
+    While halt[0] != 0 (a captured block's step after the skin trigger) the step does nothing:
+    either = 0, the forces stay those of the last step that ran (the loads a user reads), and
+    every later kernel of the step returns at once."""
+    i = wp.tid()
     if halt[0] != 0:
-        flags.either[0] = 0
+        if i == 0:
+            flags.either[0] = 0
         return
-    flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
-    used[1] = 0
-    used[2] = 0
-    work.crossing.n[0] = work.kept[0]
+    if i == 0:
+        start.step[0] = start.step[1]
+        start.step[1] = start.step[1] + 1
+        flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
+        used[1] = 0
+        used[2] = 0
+        work.crossing.n[0] = work.kept[0]
+    while i < start.f.shape[0]:
+        start.f[i] = wp.vec3d(F0, F0, F0)
+        start.t[i] = wp.vec3d(F0, F0, F0)
+        i += workers
 
 
 @wp.kernel

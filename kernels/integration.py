@@ -9,6 +9,7 @@ from typing import Any
 
 import warp as wp
 
+from .broad_phase import Motion, check_motion, count_step
 from .contact import ERR_NAN_BODY, ERR_NAN_STEP, FLAG_FIXED, FLAG_KINEMATIC, Bodies
 from .geometry import F0
 
@@ -40,8 +41,10 @@ def free_rotation(q: Any, L: Any, inertia: Any, dt: Any):
 
 @wp.func
 def integrate_body(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), gravity: wp.vec3d, dt: wp.float64,
-                   step: wp.array(dtype=wp.int32), errors: wp.array(dtype=wp.int32), i: int):
-    """Advance body i one step; its force/torque must hold this step's totals (world frame)."""
+                   step: wp.array(dtype=wp.int32), errors: wp.array(dtype=wp.int32), motion: Motion, i: int):
+    """Advance body i one step; its force/torque must hold this step's totals (world frame). The
+    pose it reaches goes through the lists' motion check (broad_phase.check_motion); a fixed
+    body's never moves."""
     flag = bodies.flags[i]
     if flag == FLAG_FIXED:
         return
@@ -71,6 +74,7 @@ def integrate_body(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), gravity: w
     bodies.q[i] = q
     bodies.v[i] = v
     bodies.w[i] = w
+    check_motion(motion, i, x, q)
 
 
 @wp.kernel
@@ -81,35 +85,21 @@ def integrate_bodies(
     dt: wp.float64,
     step: wp.array(dtype=wp.int32),
     errors: wp.array(dtype=wp.int32),
+    motion: Motion,
     halt: wp.array(dtype=wp.int32),
     workers: int,
 ):
-    """Advance every body one step (integrate_body), `workers` threads each taking every
-    workers-th body (launching.launch_loop); nothing while halt[0] != 0 (a captured block's step
-    after the skin trigger, dpdem_warp.simulator)."""
+    """Last in a step: advance every body one step (integrate_body) and check the poses it
+    reaches against the lists' references, `workers` threads each taking every workers-th body
+    (launching.launch_loop); thread 0 also counts the step toward the rebuild interval
+    (broad_phase.count_step). step[0]: the index of this step (contact_candidates.begin_step),
+    for error reports. Nothing while halt[0] != 0 (a captured block's step after the skin
+    trigger, dpdem_warp.simulator)."""
     if halt[0] != 0:
         return
     i = wp.tid()
+    if i == 0:
+        count_step(motion)
     while i < bodies.x.shape[0]:
-        integrate_body(bodies, inertia, gravity, dt, step, errors, i)
+        integrate_body(bodies, inertia, gravity, dt, step, errors, motion, i)
         i += workers
-
-
-@wp.kernel
-def clear_wrenches(f: wp.array(dtype=wp.vec3d), t: wp.array(dtype=wp.vec3d), halt: wp.array(dtype=wp.int32)):
-    """Thread per body, first in a step's force phases: its force [N] and torque [N m] (world)
-    zeroed, for the phases to add to (one launch rather than a memset of each); nothing while
-    halt[0] != 0 (integrate_bodies)."""
-    if halt[0] != 0:
-        return
-    i = wp.tid()
-    f[i] = wp.vec3d(F0, F0, F0)
-    t[i] = wp.vec3d(F0, F0, F0)
-
-
-@wp.kernel
-def advance_step(step: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32)):
-    """Single thread: the device-side step counter (names the step in error reports; a captured
-    block's count of the steps it ran), not advanced while halt[0] != 0 (integrate_bodies)."""
-    if halt[0] == 0:
-        step[0] = step[0] + 1

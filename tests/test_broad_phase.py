@@ -152,13 +152,13 @@ SKIN = 0.1
 
 
 def test_rebuild_after_interval():
-    """A move of 0.4 skin (below the half-skin trigger) brings body 1 into range; the list picks
-    it up on the rebuild_interval-th step after the last rebuild, not before."""
+    """A move of 0.4 skin (below the half-skin trigger) brings body 1 into range; the list made
+    at the start serves rebuild_interval steps and the next step picks it up, not before."""
     interval = 10
     sim = row_of_cubes(SKIN, interval, 0.2 * SKIN)
     assert pair_set(sim) == set()
     nudge(sim, 1, -0.4 * SKIN)  # now 0.2 skin inside the listing range
-    for k in range(interval - 1):
+    for k in range(interval):
         sim.step()
         assert pair_set(sim) == set(), f"list rebuilt early, at step {k + 1}"
     sim.step()
@@ -181,6 +181,26 @@ def test_rebuild_sooner_when_a_body_moved_half_the_skin():
     sim.step()
     assert pair_set(sim) == set()
     sim.check()
+
+
+def test_a_pose_set_from_outside_is_checked_before_the_next_step():
+    """Each step's integration checks the poses it writes; a pose set between steps (a user's
+    script, a restart) is checked where the host hands the run back: at a direct step's start
+    and at a captured block's. A cube teleported 1 mm into another (far past the skin trigger,
+    out of the pair list) is repelled from the first step on, captured or not, and both runs
+    end in the same state (without the block's check, its first step missed the contact)."""
+    runs = []
+    for use_graph in (False, True):
+        sim = row_of_cubes(SKIN, 1000, 0.2 * SKIN)
+        sim.use_graph, sim.block_steps = use_graph, 2
+        x = sim.state.x.numpy().copy()
+        x[1, 0] = x[0, 0] + 0.4 - 1e-3  # 0.4 m cubes (dilation included): 1 mm of overlap
+        sim.state.x.assign(x)
+        sim.run(2)
+        assert pair_set(sim) == {(0, 1)}
+        assert sim.state.v.numpy()[1, 0] > 0.0  # pushed apart
+        runs.append(sim)
+    assert_same_motion(*runs, device="cpu")
 
 
 def closing_cubes(device, use_graph: bool, speed: float = 5.0, steps: int = 200):

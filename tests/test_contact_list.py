@@ -216,7 +216,7 @@ def landed_pour():
 
 
 def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, landed_pour):
-    """With a 2 mm skin the landed pour passes the skin trigger within most captured blocks of 20
+    """With a 3 mm skin the landed pour passes the skin trigger within every captured block of 20
     steps: each such block stops there, the host rebuilds the pair list (its own captured graph)
     and launches the block's rest. The rebuild carries the history side that the last step wrote,
     so a block stopped after an odd number of steps needs the rebuild graph of the other parity;
@@ -227,7 +227,7 @@ def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, land
     arrays, scalars = landed_pour(device)
     out, parities = [], []
     for use_graph in (True, False):
-        sim = falling_pour(device, list_margin=3e-3, block_steps=20, skin=2e-3, rebuild_interval=1000)
+        sim = falling_pour(device, list_margin=3e-3, block_steps=20, skin=3e-3, rebuild_interval=1000)
         sim.use_graph = use_graph
         sim.restore(arrays, scalars)
         rebuild = sim._rebuild_now
