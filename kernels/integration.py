@@ -70,11 +70,11 @@ def integrate_body(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), gravity: w
         if errors[ERR_NAN_BODY] == 0:  # keep the first step (and a body of it) that went bad
             errors[ERR_NAN_BODY] = i + 1
             errors[ERR_NAN_STEP] = step[0]
+    check_motion(motion, i, x, q)  # before the stores, so that its loads need not wait for them (aliasing)
     bodies.x[i] = x
     bodies.q[i] = q
     bodies.v[i] = v
     bodies.w[i] = w
-    check_motion(motion, i, x, q)
 
 
 @wp.kernel
