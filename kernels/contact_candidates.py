@@ -490,7 +490,7 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         k += workers
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=80)
 def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
                       hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
                       workers: int):
