@@ -50,7 +50,7 @@ SCHEMA: dict[str, dict[str, Key]] = {
                            "radius)", nonneg),
         "list_margin_max": Key((int, float), None, "m", ">= list_margin", "most list margin of a body (default "
                                "the larger of list_margin and skin/4)", nonneg),
-        "list_steps": Key(int, 100, "steps", ">= 0", "a body's list margin lasts this many steps at its speed "
+        "list_steps": Key(int, 130, "steps", ">= 0", "a body's list margin lasts this many steps at its speed "
                           "when the list is made, within [list_margin, list_margin_max]", lambda v: v >= 0),
         "max_pairs_per_body": Key(int, 48, "", ">= 1", "pair slots per body", lambda v: v >= 1),
         "vertex_candidates_per_body": Key(int, 32, "", ">= 1", "vertex sub-contact list entries per body (they "

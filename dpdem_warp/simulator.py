@@ -32,7 +32,10 @@ class Simulator:
     rebuilds it sooner, captured blocks included, so the interval only caps the list's age);
     list_margin, list_margin_max [m]: the least and the most list margin of a body; list_steps:
     steps a body's list margin is sized to last at its speed when the list is made (0: every
-    body list_margin; collision.CollisionPipeline). concurrent: on a GPU, the contact phase's
+    body list_margin; collision.CollisionPipeline). Its default, 130, outlasts the default
+    rebuild interval, so that in steady motion the list is made at the rebuilds alone: at 100
+    the fastest bodies' margins ran out a step before each rebuild, and the list was made twice
+    per interval (the settled 1e4 pile: 12 lists in 600 steps against 6; docs/model-notes.md). concurrent: on a GPU, the contact phase's
     vertex and edge families run on two streams (CollisionPipeline.contact).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
@@ -42,7 +45,7 @@ class Simulator:
                  reference_speed: float | None = None, calibration_speed: float | None = None,
                  skin: float | None = None, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
-                 list_margin: float | None = None, list_margin_max: float | None = None, list_steps: int = 100,
+                 list_margin: float | None = None, list_margin_max: float | None = None, list_steps: int = 130,
                  phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50,
                  concurrent: bool = True):
         self.model, self.state = model, state
