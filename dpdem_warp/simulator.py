@@ -35,8 +35,9 @@ class Simulator:
     body list_margin; collision.CollisionPipeline). Its default, 130, outlasts the default
     rebuild interval, so that in steady motion the list is made at the rebuilds alone: at 100
     the fastest bodies' margins ran out a step before each rebuild, and the list was made twice
-    per interval (the settled 1e4 pile: 12 lists in 600 steps against 6; docs/model-notes.md). concurrent: on a GPU, the contact phase's
-    vertex and edge families run on two streams (CollisionPipeline.contact).
+    per interval (the settled 1e4 pile: 12 lists in 600 steps against 6; docs/model-notes.md).
+    concurrent: on a GPU, the contact phase's vertex and edge families run on two streams
+    (CollisionPipeline.contact).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
     """
@@ -249,7 +250,8 @@ class Simulator:
             out[f"contact/edge_work/{name}"] = getattr(c.edge_work, name)
         out["contact/edge_work/crossing_slot"] = c.edge_work.crossing.slot
         out["contact/steps_since"] = c.steps_since
-        out["contact/rebuild"], out["contact/skin_used"] = c.cond, c.motion.skin_used  # raised as the last step integrated
+        # the motion check's flags, raised as the last step integrated (broad_phase.check_motion)
+        out["contact/rebuild"], out["contact/skin_used"] = c.cond, c.motion.skin_used
         for k, p in enumerate(self.phases):
             if hasattr(p, "checkpoint_arrays"):
                 out.update({f"phase{k}/{n}": a for n, a in p.checkpoint_arrays().items()})
