@@ -166,6 +166,23 @@ def test_rebuild_after_interval():
     sim.check()
 
 
+def test_every_list_serves_the_interval():
+    """The list made at a rebuild within a run serves rebuild_interval steps too, as the first one
+    does: steps 1-10 use the list made at the start, step 11 rebuilds, and a body nudged into
+    range after it is picked up at step 21, not before."""
+    interval = 10
+    sim = row_of_cubes(SKIN, interval, 0.2 * SKIN)
+    for _ in range(interval + 1):
+        sim.step()
+    assert pair_set(sim) == set()
+    nudge(sim, 1, -0.4 * SKIN)  # into range, below the half-skin trigger
+    for k in range(interval - 1):
+        sim.step()
+        assert pair_set(sim) == set(), f"list rebuilt early, at step {interval + 2 + k}"
+    sim.step()
+    assert pair_set(sim) == {(0, 1)}
+
+
 def test_rebuild_sooner_when_a_body_moved_half_the_skin():
     """With a long interval: a move of 0.4 skin into range is not picked up on the next step (below
     the trigger), a further 0.2 skin (0.6 since the last rebuild) is, on the very next step; and a
