@@ -597,8 +597,8 @@ def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32
     integrated, or a direct step's check did, before this launch), and empties this step's edge
     family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the queue
     of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen and
-    the count, which fill them with atomics. One launch for what took a motion check, a force
-    zeroing, a pass start and a step counter before (four graph nodes per step).
+    the count, which fill them with atomics. It replaces three nodes of the step (the force
+    zeroing, the pass start, the step counter); the motion check went into the integration.
     While halt[0] != 0 (a captured block's step after the skin trigger) the step does nothing:
     either = 0, the forces stay those of the last step that ran (the loads a user reads), and
     every later kernel of the step returns at once."""
