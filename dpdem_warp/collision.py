@@ -237,15 +237,17 @@ class CollisionPipeline:
         wp.launch(bp.list_slots, self.model.n_bodies, [self.pairs, self.bond_intact, self.handover],
                   device=self.model.device)
 
-    def update_pairs(self, state, bodies, conditional_rebuild: bool = True) -> None:
-        """The motion check of the poses as they are (broad_phase.moved_too_far): flag a rebuild
-        (device-side) when a body moved more than skin/2 and a new sub-contact list when a body
-        may have moved half the list margin; then rebuild right away when conditional_rebuild and
-        a rebuild is flagged (else the caller rebuilds on the flag). Each step's integration
-        checks the poses it writes and counts the steps toward the interval; this launch is for
-        where the host hands the run back to the device (simulator.Simulator)."""
+    def update_pairs(self, state, bodies, conditional_rebuild: bool = True, check: bool = True) -> None:
+        """When check, the motion check of the poses as they are (broad_phase.moved_too_far): flag
+        a rebuild (device-side) when a body moved more than skin/2 and a new sub-contact list when
+        a body may have moved half the list margin; then rebuild right away when
+        conditional_rebuild and a rebuild is flagged (else the caller rebuilds on the flag). Each
+        step's integration checks the poses it writes and counts the steps toward the interval;
+        the check here is for where the host hands the run back to the device, whose poses may
+        have been set from outside (simulator.Simulator)."""
         dev = self.model.device
-        wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion], device=dev)
+        if check:
+            wp.launch(bp.moved_too_far, self.model.n_bodies, [state.x, state.q, self.motion], device=dev)
         if conditional_rebuild:
             wp.capture_if(self.cond, on_true=lambda: self.rebuild(state, bodies))
 
@@ -322,8 +324,8 @@ class CollisionPipeline:
         sub-contact list is made first when flagged; every step tests the listed crossing edge
         pairs exactly, screens the listed vertex sub-contacts and evaluates those that pass. On a
         GPU with `vertex_stream`, the vertex family (screen, then forces) runs beside the edge
-        family (planes, forces); the edge forces wait for the screen, which zeroes the pairs'
-        stiffness sums, and the two join before the step goes on.
+        family (count, planes, forces); the edge forces wait for the screen, which zeroes the
+        pairs' stiffness sums, and the two join before the step goes on.
         The listing and the keep of a list (its vertex family copied into the other side) sit in
         one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
         does neither pays for one node whose flag is down (5.0 µs on the H100,
@@ -394,9 +396,10 @@ class CollisionPipeline:
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
         # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
-        # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two slot lists, the edge-pair work lists
-        # (per item slot, edge, the bits of B's edges that may cross and its place in the live list; two
-        # crossing entry its item and edge; per slot B's candidate bits), the bonds' slots, the reference poses and bounds of the motion check
+        # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two
+        # slot lists, the edge-pair work lists (per item: slot, edge, the bits of B's edges that may
+        # cross, a place in the live list, and two crossing entries of item and edge; per slot B's
+        # candidate bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
         return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
                    + n * M * 20 + 2 * n * M * 4 + items * 36 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

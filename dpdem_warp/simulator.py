@@ -100,10 +100,12 @@ class Simulator:
     def time(self) -> float:
         return self.steps_done * self.dt
 
-    def _launch_step(self) -> None:
-        """One step, launched directly: the motion check of the poses as they are first (they may
-        have been set from outside), and a rebuild within the step when the device flags one."""
-        self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True)
+    def _launch_step(self, check: bool = True) -> None:
+        """One step, launched directly: a rebuild within it when the device flags one; first, when
+        check, the motion check of the poses as they are (the first step the host launches after
+        handing the run back: they may have been set from outside; a step after a direct step or
+        a rebuild needs none, the integration or the rebuild having checked them)."""
+        self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True, check=check)
         self._launch_forces_and_motion(self.collision.never)
 
     def _launch_captured_step(self, gated: bool) -> None:
@@ -172,10 +174,10 @@ class Simulator:
                 self._rebuild_now()
                 self._rebuild_pending = False
                 for _ in range(self.block_steps - ran):
-                    self._launch_step()
+                    self._launch_step(check=False)
         else:
-            for _ in range(self.block_steps):
-                self._launch_step()
+            for k in range(self.block_steps):
+                self._launch_step(check=k == 0)
         self.steps_done += self.block_steps
 
     def _capture_block(self, gated: bool):

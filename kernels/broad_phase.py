@@ -97,8 +97,9 @@ def count_step(m: Motion):
 def moved_too_far(x: wp.array(dtype=wp.vec3d), q: wp.array(dtype=wp.quatd), m: Motion):
     """Thread per body: the motion check of the poses as they are (check_motion). Each step's
     integration checks the poses it writes (integration.integrate_bodies); this launch checks
-    them where the host hands the run back to the device (a direct step, the start of a captured
-    block), in case they were set from outside (a restart, a test, a user's script)."""
+    them where the host hands the run back to the device (a block's first direct step, the start
+    of a captured block), in case they were set from outside (a restart, a test, a user's
+    script)."""
     i = wp.tid()
     check_motion(m, i, x[i], q[i])
 

@@ -11,10 +11,11 @@ pair-per-thread loop was the slowest part of the step): list_sub_contacts (threa
 candidates, candidate edges of both bodies, one work item per candidate edge of A),
 list_may_cross (thread per item: its candidate edges of B that may cross it while the list is
 kept), emit_edge_work (how each step tests those: kept as crossing pairs, or left to the count;
-keep_pairs; then finish_edge_listing, one thread), count_edge_pairs (thread per live item: edge_vs_edge against those; the crossing
-pairs queued after the kept ones) and planes_edge_pairs (thread per crossing pair: edge_vs_edge
-and planes_allow; a pass takes the next entry of the pool's edge family, is linked into its
-pair's list there and finds its spring of last step along the pair's list of last step). A
+keep_pairs; then finish_edge_listing, one thread), count_edge_pairs (thread per live item:
+edge_vs_edge against those; the crossing pairs queued after the kept ones) and
+planes_edge_pairs (thread per crossing pair: edge_vs_edge and planes_allow; a pass takes the next
+entry of the pool's edge family, is linked into its pair's list there and finds its spring of
+last step along the pair's list of last step). A
 pair's vertex entries are contiguous; its edge entries are a list (contact.History.e_head,
 e_next), so that no pass over the pairs has to place them: before, the planes pass tallied each
 pair's passes, a reserve pass gave each pair a range from its tally and a write pass put the
@@ -282,7 +283,7 @@ class EdgeMotion:
 @wp.func
 def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
     """EdgeMotion of the item's edge of A: each body's points move less than half its margin (COM
-    displacement + bound × rotation angle, broad_phase.moved_too_far), so each body turns by less
+    displacement + bound × rotation angle, broad_phase.check_motion), so each body turns by less
     than half its margin over its bound, and B's frame moves a point at distance ρ from B's
     centre by at most max(1, ρ/bound_B) of B's half margin; ρ is the farther end of the edge."""
     out = EdgeMotion()
@@ -408,10 +409,11 @@ def keep_pairs(work: EdgeWork, listing: EdgeListing) -> bool:
     """Keep the pairs that may cross as crossing pairs (each step's planes pass tests them, a thread
     each: no count) when there are no more of them than the count's threads and its crossings
     would be (a thread each, a pose each), none is past EDGE_BITS and they fit the crossing
-    queue; else each step's count tests the live items. H100, same call: the 1e4 pile (9.15 pairs per body may cross, 6.55 live
-    items, 7.12 crossing) ran 10,202 steps/s with the pairs kept against 9,429 with the count; the
-    1e6-cell hex sheet (at 1e4 cells 36,728 pairs, 12,234 live items, 3,099 crossing: side-by-side
-    cells' parallel edges and edges meeting at corners) 1.68 ms per step kept against 1.50."""
+    queue; else each step's count tests the live items. H100, same call: the 1e4 pile (9.15
+    pairs per body may cross, 6.55 live items, 7.12 crossing) ran 10,202 steps/s with the pairs
+    kept against 9,429 with the count; the 1e6-cell hex sheet (at 1e4 cells 36,728 pairs, 12,234
+    live items, 3,099 crossing: side-by-side cells' parallel edges and edges meeting at corners)
+    1.68 ms per step kept against 1.50."""
     n = listing.tally[0]
     return listing.tally[2] == 0 and n <= work.live.n[0] + listing.tally[1] and n <= work.cross_edge.shape[0]
 
