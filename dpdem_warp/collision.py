@@ -109,7 +109,8 @@ class CollisionPipeline:
             h.feature = wp.zeros(size, dtype=wp.int32, device=dev)
             h.slip = wp.zeros(size, dtype=wp.vec3d, device=dev)
             h.used = wp.zeros(3, dtype=wp.int32, device=dev)
-            h.screened = wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev)
+            for name in ("screened", "screened_prev", "screened_hint"):
+                setattr(h, name, wp.zeros(v_cap if pool else 1, dtype=wp.int32, device=dev))
             h.hint = wp.full(size, -1, dtype=wp.int32, device=dev)
             h.e_next = wp.full(e_cap if pool else 1, -1, dtype=wp.int32, device=dev)
             h.e_prev = e_prev
@@ -351,7 +352,7 @@ class CollisionPipeline:
         main = wp.get_stream(self.model.device) if side is not None else None
         forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
         with self._beside(main, side):
-            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_out, halt])
+            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_in, h_out, halt])
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
@@ -395,11 +396,11 @@ class CollisionPipeline:
         cap = self.hist[0].slot.shape[0]
         items = self.edge_work.slot.shape[0]
         # two pair lists, two history buffers (per slot 3 ints + stiffness; per entry slot, feature,
-        # slip, hint; per vertex-family entry its screened index, per edge-family entry its next
+        # slip, hint; per vertex-family entry its screened index, previous entry and hint, per edge-family entry its next
         # entry), the previous entries of a pass's edge pairs (one array), the carry scratch, the two
         # slot lists, the edge-pair work lists (per item: slot, edge, the bits of B's edges that may
         # cross, a place in the live list, and two crossing entries of item and edge; per slot B's
         # candidate bits), the bonds' slots, the reference poses and bounds of the motion check
         v_cap = self.hist[0].v_cap
-        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 4 + (cap - v_cap) * 4) + (cap - v_cap) * 4
+        return int(2 * (n * M * 8 + n * 4) + 2 * (n * M * 20 + cap * 36 + v_cap * 12 + (cap - v_cap) * 4) + (cap - v_cap) * 4
                    + n * M * 20 + 2 * n * M * 4 + items * 36 + n * M * 8 + self.handover.bond_slot.shape[0] * 4 + n * 120)

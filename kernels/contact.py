@@ -25,7 +25,7 @@ import warp as wp
 from .accumulate import add_scalar, add_wrench
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin, unit
 from .handover import edge_end_weight, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, hint_of,
+from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, feature_tolerance, hint_of,
                            plane_distance, vertex_vs_polyhedron_hinted)
 
 wp.set_module_options({"enable_backward": False})
@@ -117,6 +117,8 @@ class History:
     hint: wp.array(dtype=wp.int32)  # per entry: SubGeometry.hint this step (a guess for the next)
     used: wp.array(dtype=wp.int32)  # [3] entries: vertex family (at the listing), edge family, screened
     screened: wp.array(dtype=wp.int32)  # this step's vertex-family entries that may touch (used[2] of them)
+    screened_prev: wp.array(dtype=wp.int32)  # per screened entry: its entry of last step's list, -1 (previous_entry)
+    screened_hint: wp.array(dtype=wp.int32)  # per screened entry: its feature hint from last step, NO_HINT
     v_cap: int  # entries of the vertex family (the edge family has the rest)
 
 
@@ -195,7 +197,7 @@ def edge_sub_contact(geom: ShapeGeometry, sa: int, sb: int, ea: int, eb: int, a0
         return out
     efa = geom.edge_f[geom.edge_start[sa] + ea]
     p = wp.quat_rotate(R_ba, eh.pb) + t_ba
-    h = vertex_vs_polyhedron_hinted(geom, sa, p, wp.float64(1.0e-9) * geom.bound[sa], wp.float64(1.0e300), hint)
+    h = vertex_vs_polyhedron_hinted(geom, sa, p, feature_tolerance(geom, sa), wp.float64(1.0e300), hint)
     out.hint = hint_of(h)
     near_a = (h.kind == KIND_EDGE and h.feature == ea) or (
         h.kind == KIND_FACE and (h.feature == efa[0] or h.feature == efa[1]))
@@ -260,7 +262,7 @@ def vertex_sub_contact(geom: ShapeGeometry, sv: int, sp: int, kv: int, R_vp: wp.
     p = wp.quat_rotate(R_vp, vb) + t_vp
     if wp.length(p) > bounding_reach(geom, sp, gap):
         return out
-    h = vertex_vs_polyhedron_hinted(geom, sp, p, wp.float64(1.0e-9) * geom.bound[sp], gap, hint)  # past gap: no contact
+    h = vertex_vs_polyhedron_hinted(geom, sp, p, feature_tolerance(geom, sp), gap, hint)  # past gap: no contact
     out.hint = hint_of(h)
     out.delta = gap - h.sep
     if out.delta <= F0:
@@ -620,16 +622,17 @@ def entry_force_kernel(vertex: bool):
             n = hist_out.v_cap + wp.min(hist_out.used[1], hist_out.slot.shape[0] - hist_out.v_cap)
         while j < n:
             e = j
+            prev = int(-1)
+            hint = NO_HINT
             if wp.static(vertex):
                 e = hist_out.screened[j]
-            p = entry_pose(bodies, pairs, hist_out, e)
-            if wp.static(vertex):
-                prev = previous_entry(hist_in, hist_out, e)
+                prev = hist_out.screened_prev[j]  # both found by the screen
+                hint = hist_out.screened_hint[j]
             else:
                 prev = hist_out.e_prev[e - hist_out.v_cap]  # found by the planes pass
-            hint = NO_HINT
-            if prev >= 0:
-                hint = hist_in.hint[prev]
+                if prev >= 0:
+                    hint = hist_in.hint[prev]
+            p = entry_pose(bodies, pairs, hist_out, e)
             if wp.static(vertex):
                 g = vertex_feature(geom, p, hist_out.feature[e], law.blend, hint)
             else:

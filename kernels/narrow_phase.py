@@ -123,6 +123,13 @@ NO_HINT = wp.constant(-1)
 
 
 @wp.func
+def feature_tolerance(g: ShapeGeometry, shape: int) -> wp.float64:
+    """The tolerance of a closest-feature search on the shape's base polyhedron (tol of
+    vertex_vs_polyhedron and hinted_hit): 1e-9 of its bounding radius [m]."""
+    return wp.float64(1.0e-9) * g.bound[shape]
+
+
+@wp.func
 def hint_of(h: VertexHit) -> int:
     """The closest feature of a hit as one int: 4 × feature + kind (vertex_vs_polyhedron_hinted)."""
     return 4 * h.feature + h.kind
