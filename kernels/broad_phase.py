@@ -60,26 +60,28 @@ class Motion:
 
 
 @wp.func
-def rotation_angle(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
-    """Angle of the rotation from q_ref to q [rad]."""
+def rotation_chord(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
+    """2 sin(θ/2) of the rotation θ from q_ref to q: the most a point at unit distance from the
+    centre moves by it (its chord; θ would be the arc) [m per m]. A square root, where θ took an
+    arc cosine."""
     dq = q * wp.quat_inverse(q_ref)
-    return wp.float64(2.0) * wp.acos(wp.min(wp.abs(dq[3]), wp.float64(1.0)))
+    return wp.float64(2.0) * wp.length(wp.vec3d(dq[0], dq[1], dq[2]))
 
 
 @wp.func
 def check_motion(m: Motion, i: int, x: wp.vec3d, q: wp.quatd):
     """Body i at COM x, orientation q: ask for a pair-list rebuild if it moved more than half the
     skin since the last one (small bodies by bounding sphere, rotation-free; large ones add
-    bound × angle), and for a new sub-contact list if a point of it may have moved more than half
-    its list margin (COM displacement + bound × angle bounds every point's)."""
+    bound × chord), and for a new sub-contact list if a point of it may have moved more than half
+    its list margin (COM displacement + bound × chord of the rotation bounds every point's)."""
     d = wp.length(x - m.x_pairs[i])
     rb = m.large_bound[i]
     if rb > F0:
-        d = d + rb * rotation_angle(q, m.q_pairs[i])
+        d = d + rb * rotation_chord(q, m.q_pairs[i])
     if d > m.half_skin:
         m.rebuild[0] = 1
         m.skin_used[0] = 1
-    if wp.length(x - m.x_list[i]) + m.bound[i] * rotation_angle(q, m.q_list[i]) > HALF * m.margin[i]:
+    if wp.length(x - m.x_list[i]) + m.bound[i] * rotation_chord(q, m.q_list[i]) > HALF * m.margin[i]:
         m.list_due[0] = 1
 
 

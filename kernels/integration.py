@@ -11,31 +11,49 @@ import warp as wp
 
 from .broad_phase import Motion, check_motion, count_step
 from .contact import ERR_NAN_BODY, ERR_NAN_STEP, FLAG_FIXED, FLAG_KINEMATIC, Bodies
-from .geometry import F0
+from .geometry import F0, F1
 
 wp.set_module_options({"enable_backward": False})
 
 
 @wp.func
-def rotate_about_body_axis(q: Any, L: Any, inertia: Any, axis: int, h: Any):
-    """Exact flow of H_axis = L_axis² / (2 I_axis) over h: returns (q, L_body). Generic over the
-    precision (quatd/vec3d/float64 in the engine; float32 in the precision test)."""
+def sin_cos(x: Any):
+    """sin x, cos x [x in rad]. For |x| <= 1/32 (the half-angles of a step's sub-rotations are far
+    smaller) by their Taylor polynomials to x⁷ and x⁸, whose truncation (x⁹/9!, x¹⁰/10!) is below
+    1e-19 of float64's half ulp there: no argument reduction on the integration's dependent path.
+    Generic over the precision."""
+    if wp.abs(x) > type(x)(0.03125):
+        return wp.sin(x), wp.cos(x)
+    x2 = x * x
+    s = x + x * x2 * (type(x)(-1.0 / 6.0) + x2 * (type(x)(1.0 / 120.0) + x2 * type(x)(-1.0 / 5040.0)))
+    c = type(x)(1.0) + x2 * (type(x)(-0.5) + x2 * (type(x)(1.0 / 24.0) + x2 * (type(x)(-1.0 / 720.0)
+                                                                                 + x2 * type(x)(1.0 / 40320.0))))
+    return s, c
+
+
+@wp.func
+def rotate_about_body_axis(q: Any, L: Any, inv_inertia: Any, axis: int, h: Any):
+    """Exact flow of H_axis = L_axis² / (2 I_axis) over h: returns (q, L_body); inv_inertia: the
+    principal moments' reciprocals. Generic over the precision (quatd/vec3d/float64 in the
+    engine; float32 in the precision test)."""
+    s, c = sin_cos(type(h)(0.5) * h * L[axis] * inv_inertia[axis])
     e = type(L)()
-    e[axis] = type(h)(1.0)
-    dq = wp.quat_from_axis_angle(e, h * L[axis] / inertia[axis])
+    e[axis] = s
+    dq = type(q)(e[0], e[1], e[2], c)  # the rotation by h L_axis / I_axis about the body axis
     return q * dq, wp.quat_rotate_inv(dq, L)
 
 
 @wp.func
-def free_rotation(q: Any, L: Any, inertia: Any, dt: Any):
+def free_rotation(q: Any, L: Any, inv_inertia: Any, dt: Any):
     """Torque-free motion over dt by the symmetric splitting x(h/2) y(h/2) z(h) y(h/2) x(h/2):
-    (orientation body -> world, body-frame angular momentum) -> the same after dt."""
+    (orientation body -> world, body-frame angular momentum) -> the same after dt; inv_inertia:
+    the principal moments' reciprocals."""
     h = type(dt)(0.5) * dt
-    q, L = rotate_about_body_axis(q, L, inertia, 0, h)
-    q, L = rotate_about_body_axis(q, L, inertia, 1, h)
-    q, L = rotate_about_body_axis(q, L, inertia, 2, dt)
-    q, L = rotate_about_body_axis(q, L, inertia, 1, h)
-    q, L = rotate_about_body_axis(q, L, inertia, 0, h)
+    q, L = rotate_about_body_axis(q, L, inv_inertia, 0, h)
+    q, L = rotate_about_body_axis(q, L, inv_inertia, 1, h)
+    q, L = rotate_about_body_axis(q, L, inv_inertia, 2, dt)
+    q, L = rotate_about_body_axis(q, L, inv_inertia, 1, h)
+    q, L = rotate_about_body_axis(q, L, inv_inertia, 0, h)
     return wp.normalize(q), L
 
 
@@ -61,10 +79,11 @@ def integrate_body(bodies: Bodies, inertia: wp.array(dtype=wp.vec3d), gravity: w
         v = v + (bodies.f[i] * bodies.inv_mass[i] + gravity) * dt
         x = x + v * dt
         I = inertia[i]
+        inv_I = wp.vec3d(F1 / I[0], F1 / I[1], F1 / I[2])  # three divisions side by side, then products
         wb = wp.quat_rotate_inv(q, w)
         L = wp.cw_mul(I, wb) + wp.quat_rotate_inv(q, bodies.t[i]) * dt
-        q, L = free_rotation(q, L, I, dt)
-        w = wp.quat_rotate(q, wp.cw_div(L, I))
+        q, L = free_rotation(q, L, inv_I, dt)
+        w = wp.quat_rotate(q, wp.cw_mul(L, inv_I))
     s = x[0] + x[1] + x[2] + v[0] + v[1] + v[2] + w[0] + w[1] + w[2]
     if not wp.isfinite(s):
         if errors[ERR_NAN_BODY] == 0:  # keep the first step (and a body of it) that went bad

@@ -103,10 +103,11 @@ def free_rotation_kernel(quat, vec, scalar):
     def run(q0: quat, L0: vec, inertia: vec, dt: scalar, w_body: wp.array(dtype=vec), L_world: wp.array(dtype=vec)):
         q = q0
         L = L0
+        one = scalar(1.0)
         for i in range(w_body.shape[0]):
             w_body[i] = wp.cw_div(L, inertia)
             L_world[i] = wp.quat_rotate(q, L)
-            q, L = free_rotation(q, L, inertia, dt)
+            q, L = free_rotation(q, L, wp.cw_div(vec(one, one, one), inertia), dt)
 
     return run
 
