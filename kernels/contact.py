@@ -11,7 +11,7 @@ When the sub-contact list is due (collision.CollisionPipeline): the cull (pair_c
 pairs that may touch and contact_candidates lists, per pair, the features that may touch (vertex
 sub-contacts and edge pairs, in two families), both within the list margin; every step the
 listed edge pairs are tested again exactly and the listed vertices screened against the face
-planes, then one thread per feature left evaluates it (vertex_contact_forces,
+planes and by their hinted feature, then one thread per feature left evaluates it (vertex_contact_forces,
 edge_contact_forces) and adds its force and torque to both bodies with atomics. Spreading a
 pair's features over threads keeps the threads of a GPU warp on the same short path instead of
 one thread looping over every feature of its pair. The list doubles as the tangential history:
@@ -25,8 +25,8 @@ import warp as wp
 from .accumulate import add_scalar, add_wrench
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin, unit
 from .handover import edge_end_weight, margin_gradient
-from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge, feature_tolerance, hint_of,
-                           plane_distance, vertex_vs_polyhedron_hinted)
+from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge,
+                           feature_tolerance, hint_of, plane_distance, vertex_vs_polyhedron_hinted)
 
 wp.set_module_options({"enable_backward": False})
 

@@ -27,8 +27,8 @@ margin, the interior test of the edge pairs (edges_may_cross) by how far A's edg
 B's frame before the list is made again (a_edge_motion); keep_vertex_list then copies the vertex
 family to the other side of the history buffer. Every step runs the count (over no item when the
 pairs are kept), the planes pass (exact tests) and screen_vertex_entries, which passes on the
-listed vertex sub-contacts within the gap of every face plane (and zeroes the pairs' stiffness
-sums for both force kernels)."""
+listed vertex sub-contacts within the gap of every face plane and not found beyond it by their
+hinted feature (and zeroes the pairs' stiffness sums for both force kernels)."""
 import warp as wp
 
 from .accumulate import add_count
@@ -36,8 +36,8 @@ from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
-from .narrow_phase import (NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross, feature_tolerance, hinted_hit,
-                           hint_of, outside_bits, outside_sets)
+from .narrow_phase import (NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross, feature_tolerance,
+                           hinted_hit, hint_of, outside_bits, outside_sets)
 
 wp.set_module_options({"enable_backward": False})
 
