@@ -16,18 +16,29 @@ from .geometry import F0, F1
 wp.set_module_options({"enable_backward": False})
 
 
+# Taylor coefficients of sin and cos, as float64 constants: a literal quotient in a kernel
+# (1.0 / 6.0) is formed in float32, 3e-8 off
+SIN_3 = wp.constant(wp.float64(-1.0 / 6.0))
+SIN_5 = wp.constant(wp.float64(1.0 / 120.0))
+SIN_7 = wp.constant(wp.float64(-1.0 / 5040.0))
+COS_2 = wp.constant(wp.float64(-0.5))
+COS_4 = wp.constant(wp.float64(1.0 / 24.0))
+COS_6 = wp.constant(wp.float64(-1.0 / 720.0))
+COS_8 = wp.constant(wp.float64(1.0 / 40320.0))
+SMALL_HALF_ANGLE = wp.constant(wp.float64(0.03125))  # [rad]: 1/32, where the polynomials hold
+
+
 @wp.func
 def sin_cos(x: Any):
     """sin x, cos x [x in rad]. For |x| <= 1/32 (the half-angles of a step's sub-rotations are far
     smaller) by their Taylor polynomials to x⁷ and x⁸, whose truncation (x⁹/9!, x¹⁰/10!) is below
     1e-19 of float64's half ulp there: no argument reduction on the integration's dependent path.
-    Generic over the precision."""
-    if wp.abs(x) > type(x)(0.03125):
+    Generic over the precision (the coefficients rounded to it)."""
+    if wp.abs(x) > type(x)(SMALL_HALF_ANGLE):
         return wp.sin(x), wp.cos(x)
     x2 = x * x
-    s = x + x * x2 * (type(x)(-1.0 / 6.0) + x2 * (type(x)(1.0 / 120.0) + x2 * type(x)(-1.0 / 5040.0)))
-    c = type(x)(1.0) + x2 * (type(x)(-0.5) + x2 * (type(x)(1.0 / 24.0) + x2 * (type(x)(-1.0 / 720.0)
-                                                                                 + x2 * type(x)(1.0 / 40320.0))))
+    s = x + x * x2 * (type(x)(SIN_3) + x2 * (type(x)(SIN_5) + x2 * type(x)(SIN_7)))
+    c = type(x)(1.0) + x2 * (type(x)(COS_2) + x2 * (type(x)(COS_4) + x2 * (type(x)(COS_6) + x2 * type(x)(COS_8))))
     return s, c
 
 

@@ -15,7 +15,7 @@ import pytest
 import warp as wp
 from scipy.integrate import solve_ivp
 
-from dpdem_warp.kernels.integration import free_rotation
+from dpdem_warp.kernels.integration import free_rotation, sin_cos
 
 sys.path.insert(0, os.path.dirname(__file__))
 from dem_scenes import free_body, spin  # noqa: E402
@@ -143,3 +143,38 @@ def test_torque_free_precision_float32_figure():
     assert max(drift["float64"]) < CONSERVATION_TOL
     # the rounding bound above; a splitting error would show in float64 first
     assert max(drift["float32"]) < n * 5 * np.finfo(np.float32).eps / 2
+
+
+def sin_cos_kernel(scalar):
+    """Thread per argument: integration.sin_cos in the given precision."""
+
+    @wp.kernel(module="unique")
+    def run(x: wp.array(dtype=scalar), s: wp.array(dtype=scalar), c: wp.array(dtype=scalar)):
+        i = wp.tid()
+        si, ci = sin_cos(x[i])
+        s[i] = si
+        c[i] = ci
+
+    return run
+
+
+@pytest.mark.parametrize("scalar, dtype, ulps", [(wp.float64, np.float64, 2.0), (wp.float32, np.float32, 2.0)])
+def test_sin_cos_matches_the_library(scalar, dtype, ulps):
+    """The sub-rotations' sine and cosine (Taylor polynomials to x⁷ and x⁸ for |x| <= 1/32, the
+    library beyond) against numpy's, to 2 ulps of the result (measured: 1.0 in float64, 0.5 in
+    float32; the polynomials' truncation is below 1e-19 ulp there, the rest is rounding): over |x|
+    up to 1/32 (a step's half-angles are 1e-5 to 1e-3), across the switch, and beyond it. A wrong
+    coefficient is off by far more: a dropped x⁷ term by 2,000 ulps at x = 1/32, coefficients
+    formed in float32 (a literal 1.0 / 6.0 in a kernel) by 44,000."""
+    x = np.concatenate([np.linspace(-1.0 / 32.0, 1.0 / 32.0, 4001), [1e-12, -3e-7, 0.0],
+                        np.nextafter(np.array([1.0 / 32.0, -1.0 / 32.0]), 0.0), [0.04, -0.5, 2.0, 10.0]])
+    x = x.astype(dtype)
+    xs = wp.array(x, dtype=scalar, device="cpu")
+    s = wp.zeros(len(x), dtype=scalar, device="cpu")
+    c = wp.zeros(len(x), dtype=scalar, device="cpu")
+    wp.launch(sin_cos_kernel(scalar), len(x), [xs, s, c], device="cpu")
+    x64 = x.astype(np.float64)
+    for got, ref in ((s.numpy(), np.sin(x64)), (c.numpy(), np.cos(x64))):
+        ulp = np.spacing(np.abs(ref).astype(dtype)).astype(np.float64)
+        err = np.abs(got.astype(np.float64) - ref) / np.maximum(ulp, np.finfo(dtype).tiny)
+        assert err.max() <= ulps, f"{err.max():.2f} ulps at x = {x[int(np.argmax(err))]}"
