@@ -36,8 +36,8 @@ from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
-from .narrow_phase import (NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross, feature_tolerance,
-                           hinted_hit, hint_of, outside_bits, outside_sets)
+from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross,
+                           feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -588,6 +588,9 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
             if h.kind >= 0 and gap - h.sep <= F0:  # the force kernel's no-overlap exit, by the same hit
                 keep = False
                 hist.hint[j] = hint_of(h)
+            # for the force kernel, which evaluates the same point: a hint found right skips its
+            # region tests, one found wrong is not tried again (the full search follows either way)
+            hint = wp.where(h.kind >= 0, hint + HINT_CHECKED, NO_HINT)
         if not keep:
             hist.slip[j] = wp.vec3d(F0, F0, F0)
         k = add_count(hist.used, 2, wp.where(keep, 1, 0))  # every thread: the warp adds once

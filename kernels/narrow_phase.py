@@ -120,6 +120,9 @@ def vertex_vs_polyhedron(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.floa
 
 
 NO_HINT = wp.constant(-1)
+# added to a hint that hinted_hit has found right for this very point (the vertex screen, for the
+# force kernel): its region tests are skipped, the hit computed as they would have let it be
+HINT_CHECKED = wp.constant(1 << 30)
 
 
 @wp.func
@@ -142,11 +145,15 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
     then no other feature can be vertex_vs_polyhedron's answer (the regions are disjoint; the
     margin covers its tolerance), and the hit is what it would return (a vertex's point is the
     vertex itself, where the search gives a + 1·(b − a) from one of its edges). Else kind = -1.
-    Any int is a safe hint: a wrong feature fails its region test."""
+    Any int is a safe hint: a wrong feature fails its region test. A hint + HINT_CHECKED skips the
+    region tests: for a point whose hint passed them here already (same p, shape and tol)."""
     hit = VertexHit()
     hit.kind = -1
     if hint < 0:
         return hit
+    checked = hint >= HINT_CHECKED
+    if checked:
+        hint = hint - HINT_CHECKED
     kind = hint % 4
     f = hint / 4
     v0 = g.vert_start[shape]
@@ -158,7 +165,7 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
             return hit
         fi = g.face_start[shape] + f
         s = wp.dot(g.face_normal[fi], p) - g.face_offset[fi]
-        if s <= margin or not point_in_face(g, shape, f, p, -tol):
+        if not checked and (s <= margin or not point_in_face(g, shape, f, p, -tol)):
             return hit
         hit.sep = s
         hit.normal = g.face_normal[fi]
@@ -171,19 +178,20 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
         a = g.vert[v0 + ev[0]]
         b = g.vert[v0 + ev[1]]
         t = closest_on_segment(p, a, b)
-        length = wp.length(b - a)
-        if t * length <= tol or (F1 - t) * length <= tol:
-            return hit
-        ef = g.edge_f[e0 + f]
-        slots = g.edge_face_slot[e0 + f]
-        f0 = g.face_start[shape]
-        for side in range(2):
-            k = g.face_vstart[f0 + ef[side]] + slots[side]
-            if wp.dot(p, g.face_edge_normal[k]) - g.face_edge_offset[k] >= -tol:
+        if not checked:
+            length = wp.length(b - a)
+            if t * length <= tol or (F1 - t) * length <= tol:
                 return hit
+            ef = g.edge_f[e0 + f]
+            slots = g.edge_face_slot[e0 + f]
+            f0 = g.face_start[shape]
+            for side in range(2):
+                k = g.face_vstart[f0 + ef[side]] + slots[side]
+                if wp.dot(p, g.face_edge_normal[k]) - g.face_edge_offset[k] >= -tol:
+                    return hit
         q = a + t * (b - a)
         d = wp.length(p - q)
-        if d <= margin:
+        if not checked and d <= margin:
             return hit
         hit.sep = d
         hit.normal = (p - q) * (F1 / d)
@@ -196,18 +204,19 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
         v = g.vert[v0 + f]
         rel = p - v
         d = wp.length(rel)
-        if d <= margin:
-            return hit
-        dirs = g.vert_dir_start[shape] + f * nv
-        w = bit_walk(g.vert_edges[v0 + f])
-        while w.rest != wp.uint64(0):
-            ev = g.edge_v[e0 + w.index]
-            u = ev[0]
-            if u == f:
-                u = ev[1]
-            if wp.dot(rel, g.vert_dir[dirs + u]) >= -tol:
+        if not checked:
+            if d <= margin:
                 return hit
-            w = bit_walk_next(w)
+            dirs = g.vert_dir_start[shape] + f * nv
+            w = bit_walk(g.vert_edges[v0 + f])
+            while w.rest != wp.uint64(0):
+                ev = g.edge_v[e0 + w.index]
+                u = ev[0]
+                if u == f:
+                    u = ev[1]
+                if wp.dot(rel, g.vert_dir[dirs + u]) >= -tol:
+                    return hit
+                w = bit_walk_next(w)
         hit.sep = d
         hit.normal = rel * (F1 / d)
         hit.point = v

@@ -16,8 +16,8 @@ import warp as wp
 from dpdem_warp import shapes
 from dpdem_warp.builder import pack_shapes
 from dpdem_warp.kernels.geometry import ShapeGeometry
-from dpdem_warp.kernels.narrow_phase import (KIND_EDGE, KIND_FACE, KIND_VERTEX, VertexHit, hinted_hit, hint_of,
-                                             vertex_vs_polyhedron, vertex_vs_polyhedron_hinted)
+from dpdem_warp.kernels.narrow_phase import (HINT_CHECKED, KIND_EDGE, KIND_FACE, KIND_VERTEX, VertexHit, hinted_hit,
+                                             hint_of, vertex_vs_polyhedron, vertex_vs_polyhedron_hinted)
 
 N_POINTS = 1500  # per shape
 
@@ -36,9 +36,11 @@ def hint_shapes() -> list:
 def hint_trials(g: ShapeGeometry, shape: wp.array(dtype=wp.int32), pts: wp.array(dtype=wp.vec3d),
                 hints: wp.array2d(dtype=wp.int32), full_hit: wp.array(dtype=VertexHit),
                 accepted: wp.array2d(dtype=wp.int32), agrees: wp.array2d(dtype=wp.int32),
-                same_as_full: wp.array2d(dtype=wp.int32), sep_err: wp.array2d(dtype=wp.float64)):
+                same_as_full: wp.array2d(dtype=wp.int32), checked_same: wp.array2d(dtype=wp.int32),
+                sep_err: wp.array2d(dtype=wp.float64)):
     """Point i against hint j: accepted by hinted_hit; if so, whether it names the full search's
-    feature; whether vertex_vs_polyhedron_hinted returns the full answer bit for bit; |Δ sep|."""
+    feature; whether vertex_vs_polyhedron_hinted returns the full answer bit for bit; whether the
+    accepted hint + HINT_CHECKED (its region tests skipped) gives the same hit bit for bit; |Δ sep|."""
     i, j = wp.tid()
     s = shape[i]
     p = pts[i]
@@ -48,6 +50,10 @@ def hint_trials(g: ShapeGeometry, shape: wp.array(dtype=wp.int32), pts: wp.array
     h = hinted_hit(g, s, p, tol, hints[i, j])
     accepted[i, j] = int(h.kind >= 0)
     agrees[i, j] = int(h.kind == full.kind and h.feature == full.feature)
+    if h.kind >= 0:
+        c = hinted_hit(g, s, p, tol, hints[i, j] + HINT_CHECKED)
+        checked_same[i, j] = int(c.kind == h.kind and c.feature == h.feature and c.sep == h.sep
+                                 and c.point == h.point and c.normal == h.normal)
     r = vertex_vs_polyhedron_hinted(g, s, p, tol, wp.float64(1.0e300), hints[i, j])
     exact = r.kind == full.kind and r.feature == full.feature and r.sep == full.sep
     exact = exact and r.point == full.point and r.normal == full.normal
@@ -91,18 +97,21 @@ def test_hint_is_accepted_only_for_the_full_searchs_feature(device):
     pts, owner, hint_rows = np.vstack(pts), np.concatenate(owner), np.vstack(hint_rows)
     m = len(pts)
     full = wp.zeros(m, dtype=VertexHit, device=device)
-    outs = [wp.zeros((m, n_hints), dtype=wp.int32, device=device) for _ in range(3)]
+    outs = [wp.zeros((m, n_hints), dtype=wp.int32, device=device) for _ in range(4)]
     err = wp.zeros((m, n_hints), dtype=wp.float64, device=device)
     wp.launch(hint_trials, (m, n_hints), [g, wp.array(owner, dtype=wp.int32, device=device),
                                           wp.array(pts, dtype=wp.vec3d, device=device),
                                           wp.array(hint_rows, dtype=wp.int32, device=device), full, *outs, err],
               device=device)
-    accepted, agrees, same = (o.numpy().astype(bool) for o in outs)
+    accepted, agrees, same, checked_same = (o.numpy().astype(bool) for o in outs)
     err = err.numpy()
     fh = full.numpy()
     kind, feature, sep = fh["kind"], fh["feature"], fh["sep"]
     # a hint is accepted only if it names the feature the full search returns
     assert not (accepted & ~agrees).any(), f"{(accepted & ~agrees).sum()} wrong features accepted"
+    # an accepted hint, marked as checked (the vertex screen's, for the force kernel), gives the
+    # same hit bit for bit without its region tests
+    assert checked_same[accepted].all(), f"{(accepted & ~checked_same).sum()} checked hits differ"
     # a hint that is not accepted changes nothing, bit for bit (the full search runs)
     assert same[~accepted].all()
     # an accepted face or edge hint gives the full search's answer bit for bit (same formulas);
