@@ -26,7 +26,7 @@ from .accumulate import add_scalar, add_wrench
 from .geometry import F0, F1, HALF, ShapeGeometry, ramp, ramp_slope, support_margin, unit
 from .handover import edge_end_weight, margin_gradient
 from .narrow_phase import (KIND_EDGE, KIND_FACE, NO_HINT, bounding_reach, crossed_normal, edge_vs_edge,
-                           feature_tolerance, hint_of, plane_distance, vertex_vs_polyhedron_hinted)
+                           feature_tolerance, hint_of, plain_hint, plane_distance, vertex_vs_polyhedron_hinted)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -163,11 +163,12 @@ class SubGeometry:
 
 @wp.func
 def no_sub_contact(hint: int) -> SubGeometry:
-    """A SubGeometry that does not touch (valid 0, weight 0), carrying the hint on."""
+    """A SubGeometry that does not touch (valid 0, weight 0), carrying the hint on (without a
+    HINT_CHECKED mark: it was this step's point's)."""
     out = SubGeometry()
     out.valid = 0
     out.weight = F0
-    out.hint = hint
+    out.hint = plain_hint(hint)
     return out
 
 

@@ -126,6 +126,14 @@ HINT_CHECKED = wp.constant(1 << 30)
 
 
 @wp.func
+def plain_hint(hint: int) -> int:
+    """The hint without its HINT_CHECKED mark (what is stored for the next step, whose points differ)."""
+    if hint >= HINT_CHECKED:
+        return hint - HINT_CHECKED
+    return hint
+
+
+@wp.func
 def feature_tolerance(g: ShapeGeometry, shape: int) -> wp.float64:
     """The tolerance of a closest-feature search on the shape's base polyhedron (tol of
     vertex_vs_polyhedron and hinted_hit): 1e-9 of its bounding radius [m]."""
@@ -152,8 +160,7 @@ def hinted_hit(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: wp.float64, hint:
     if hint < 0:
         return hit
     checked = hint >= HINT_CHECKED
-    if checked:
-        hint = hint - HINT_CHECKED
+    hint = plain_hint(hint)
     kind = hint % 4
     f = hint / 4
     v0 = g.vert_start[shape]

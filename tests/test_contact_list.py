@@ -13,6 +13,7 @@ from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.generators import pour
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels.geometry import ShapeGeometry
+from dpdem_warp.kernels.narrow_phase import HINT_CHECKED
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
@@ -85,6 +86,8 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
                   device=device)
         passed = np.zeros(listed, dtype=bool)
         passed[h.screened.numpy()[:screened]] = True
+        # the hints kept for the next step are plain: a HINT_CHECKED mark is for this step's points
+        assert (h.hint.numpy() < HINT_CHECKED).all()
         return passed, code.numpy()[:listed]
 
     for _ in range(4):
