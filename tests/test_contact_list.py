@@ -86,8 +86,6 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
                   device=device)
         passed = np.zeros(listed, dtype=bool)
         passed[h.screened.numpy()[:screened]] = True
-        # the hints kept for the next step are plain: a HINT_CHECKED mark is for this step's points
-        assert (h.hint.numpy() < HINT_CHECKED).all()
         return passed, code.numpy()[:listed]
 
     for _ in range(4):
@@ -98,6 +96,22 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
         dropped += int((~passed).sum())
         touching += int(touches.sum())
     assert touching > 100 and dropped > 100
+
+
+def test_checked_hints_stay_in_their_step(device):
+    """The screen hands the force kernel the hints it found right for this step's points, marked
+    HINT_CHECKED (the force kernel then skips their region tests); the hints stored for the next
+    step, whose points differ, are plain on both sides of the history, along the pour."""
+    sim = falling_pour(device)
+    c = sim.collision
+    marked = 0
+    for _ in range(3):
+        sim.run(int(0.08 / sim.dt))
+        h = c.hist[c.parity]  # the side the last step wrote
+        marked += int((h.screened_hint.numpy()[: int(h.used.numpy()[2])] >= HINT_CHECKED).sum())
+        for side in c.hist:
+            assert (side.hint.numpy() < HINT_CHECKED).all()
+    assert marked > 100  # the screen did mark hints: the check above is not vacuous
 
 
 @pytest.mark.parametrize("margins", ["one", "per_body"])
