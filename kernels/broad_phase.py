@@ -8,7 +8,7 @@ with an oriented box in their own frame. Body i's pairs sit in slots i*M .. i*M+
 import warp as wp
 
 from .contact import ERR_PAIR_OVERFLOW, FLAG_DYNAMIC, Bodies, History, PairList, SlotList
-from .geometry import F0, HALF, ShapeGeometry
+from .geometry import F0, F1, HALF, ShapeGeometry
 
 wp.set_module_options({"enable_backward": False})
 
@@ -60,28 +60,31 @@ class Motion:
 
 
 @wp.func
-def rotation_chord(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
-    """2 sin(θ/2) of the rotation θ from q_ref to q: the most a point at unit distance from the
-    centre moves by it (its chord; θ would be the arc) [m per m]. A square root, where θ took an
-    arc cosine."""
+def rotation_angle_bound(q: wp.quatd, q_ref: wp.quatd) -> wp.float64:
+    """An upper bound of the angle θ of the rotation from q_ref to q [rad]: 2 tan(θ/2) =
+    2 |vec(dq)| / |w(dq)| >= θ, within θ³/12 of it (a square root and a reciprocal, where θ itself
+    took an arc cosine; infinite at θ = π). It bounds what the angle bounds: a point at unit
+    distance from the centre moves by less, and a direction turns by less (the listing's
+    contact_candidates.a_edge_motion)."""
     dq = q * wp.quat_inverse(q_ref)
-    return wp.float64(2.0) * wp.length(wp.vec3d(dq[0], dq[1], dq[2]))
+    return wp.float64(2.0) * wp.length(wp.vec3d(dq[0], dq[1], dq[2])) * (F1 / wp.abs(dq[3]))
 
 
 @wp.func
 def check_motion(m: Motion, i: int, x: wp.vec3d, q: wp.quatd):
     """Body i at COM x, orientation q: ask for a pair-list rebuild if it moved more than half the
     skin since the last one (small bodies by bounding sphere, rotation-free; large ones add
-    bound × chord), and for a new sub-contact list if a point of it may have moved more than half
-    its list margin (COM displacement + bound × chord of the rotation bounds every point's)."""
+    bound × angle), and for a new sub-contact list if a point of it may have moved more than half
+    its list margin (COM displacement + bound × angle bounds every point's; the angle by
+    rotation_angle_bound)."""
     d = wp.length(x - m.x_pairs[i])
     rb = m.large_bound[i]
     if rb > F0:
-        d = d + rb * rotation_chord(q, m.q_pairs[i])
+        d = d + rb * rotation_angle_bound(q, m.q_pairs[i])
     if d > m.half_skin:
         m.rebuild[0] = 1
         m.skin_used[0] = 1
-    if wp.length(x - m.x_list[i]) + m.bound[i] * rotation_chord(q, m.q_list[i]) > HALF * m.margin[i]:
+    if wp.length(x - m.x_list[i]) + m.bound[i] * rotation_angle_bound(q, m.q_list[i]) > HALF * m.margin[i]:
         m.list_due[0] = 1
 
 

@@ -14,10 +14,12 @@ import sys
 
 import numpy as np
 import pytest
+import warp as wp
 from scipy.spatial.transform import Rotation
 
 from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.kernels import broad_phase as bp
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import SimulationError, Simulator
 
@@ -401,3 +403,34 @@ def test_pair_overflow_during_run():
     sim.state.x.assign(x)
     with pytest.raises(SimulationError, match=r"max_pairs_per_body=3"):
         sim.run(5)
+
+
+@wp.kernel
+def angle_bounds(q: wp.array(dtype=wp.quatd), q_ref: wp.array(dtype=wp.quatd), out: wp.array(dtype=wp.float64)):
+    i = wp.tid()
+    out[i] = bp.rotation_angle_bound(q[i], q_ref[i])
+
+
+def test_rotation_angle_bound_bounds_the_angle():
+    """The motion check's rotation angle (broad_phase.rotation_angle_bound, 2 tan(θ/2)) is never
+    below the true angle θ, since the listing's edge-direction bound (a_edge_motion's turn) and
+    the point displacements rest on it, and is 2 tan(θ/2) to rounding (θ + θ³/12 + ...), so the
+    check asks for lists hardly sooner than the angle would: random references and turns of 1e-6
+    to 0.5 rad about random axes, q and -q alike. A chord 2 sin(θ/2) (below θ) fails the first
+    assertion; the rtol 1e-9 covers the quaternion products' rounding (about 1e-16 rad over
+    angles down to 1e-6)."""
+    rng = np.random.default_rng(3)
+    n = 2000
+    ref = Rotation.random(n, random_state=rng)
+    theta = 10.0 ** rng.uniform(-6.0, np.log10(0.5), n)
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1)[:, None]
+    q = (Rotation.from_rotvec(theta[:, None] * axis) * ref).as_quat()
+    q[::2] *= -1.0  # the same rotation
+    out = wp.zeros(n, dtype=wp.float64, device="cpu")
+    wp.launch(angle_bounds, n, [wp.array(q, dtype=wp.quatd, device="cpu"),
+                                wp.array(ref.as_quat(), dtype=wp.quatd, device="cpu"), out], device="cpu")
+    bound = out.numpy()
+    assert (bound >= theta * (1.0 - 1e-9)).all()  # rounding of the quaternion products, 1e-16 rad
+    # and is 2 tan(θ/2) itself, θ + θ³/12 + ..., so the check asks for lists no sooner than that
+    assert np.allclose(bound, 2.0 * np.tan(0.5 * theta), rtol=1e-9, atol=0.0)

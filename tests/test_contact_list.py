@@ -180,8 +180,8 @@ def test_list_margins_follow_the_speeds_at_the_listing(device):
 def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
     """A body moved just under half its list margin keeps the list; just over asks for a new one,
     by translating its COM or by turning it about its COM (a point at the bounding radius moves
-    its chord, 2 bound sin(angle/2)). The body falls, so its margin is above the least one
-    (per-body margins)."""
+    bound × angle at most; the check's angle, 2 tan(angle/2), is within 3e-5 of it here). The
+    body falls, so its margin is above the least one (per-body margins)."""
     sim = falling_pour(device)
     c = sim.collision
     sim.step()  # the first step makes the list
@@ -196,7 +196,7 @@ def test_motion_past_half_the_margin_asks_for_a_list(device, motion):
             x[body] = c.motion.x_list.numpy()[body] + factor * half * np.array([0.6, 0.0, 0.8])
             q[body] = c.motion.q_list.numpy()[body]
         else:
-            angle = 2.0 * np.arcsin(0.5 * factor * half / sim.model.bounds[body])
+            angle = factor * half / sim.model.bounds[body]
             turn = Rotation.from_rotvec([0.0, angle, 0.0])
             q[body] = (turn * Rotation.from_quat(c.motion.q_list.numpy()[body])).as_quat()
             x[body] = c.motion.x_list.numpy()[body]
