@@ -14,6 +14,7 @@ WARPS_PER_SM = 64  # resident warps of an SM at most (2,048 threads: sm_80, sm_9
 BLOCKS_PER_SM = 32  # resident blocks of an SM at most (sm_80, sm_90)
 WAVE_BLOCKS = (256, 128)  # threads per block a one-wave launch may take, largest first (Warp compiles a
 # module once per block size it is launched with: two sizes, two compiles)
+SPREAD_BLOCKS = (256, 128, 64)  # threads per block a thread-per-item launch may take (spread_block)
 
 
 def loop_workers(device, items: int) -> int:
@@ -21,6 +22,23 @@ def loop_workers(device, items: int) -> int:
     on the CPU, where every thread of a launch copies the kernel's struct arguments (~70 ns
     each). A count held on the device takes `wave` instead."""
     return max(1, int(items)) if wp.get_device(device).is_cuda else 1
+
+
+def spread_shape(items: int, sms: int) -> int:
+    """Threads per block of a thread-per-item launch over `items` on a GPU of `sms` SMs: the
+    largest of SPREAD_BLOCKS that still gives every SM a block (the smallest if none does)."""
+    for block in SPREAD_BLOCKS:
+        if -(-max(1, int(items)) // block) >= sms:
+            return block
+    return SPREAD_BLOCKS[-1]
+
+
+def spread_block(device, items: int) -> int:
+    """spread_shape on a GPU, so that a small scene's per-body kernels (a long dependent chain
+    per thread: the integration) run on all SMs with few warps each, not on a third of them with
+    eight (1e4 bodies in 256-thread blocks: 40 of the H100's 132 SMs); BLOCK on the CPU."""
+    d = wp.get_device(device)
+    return spread_shape(items, d.sm_count) if d.is_cuda else BLOCK
 
 
 class Wave(NamedTuple):

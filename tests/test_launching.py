@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
-from dpdem_warp.launching import BLOCK, WARPS_PER_SM, wave, wave_shape
+from dpdem_warp.launching import BLOCK, WARPS_PER_SM, spread_block, spread_shape, wave, wave_shape
 
 
 @pytest.mark.parametrize("registers, shape", [
@@ -35,3 +35,18 @@ def test_wave_of_a_kernel(device):
         block, blocks = wave_shape(regs)
         assert w == (block * blocks * d.sm_count, block)
         assert d.sm_count * 128 <= w.threads <= d.sm_count * WARPS_PER_SM * 32
+
+
+@pytest.mark.parametrize("items, sms, block", [
+    (10_005, 132, 64),       # the 1e4 pile on an H100: 157 blocks of 64; 128 would fill 79 SMs
+    (100_005, 132, 256),     # 391 blocks of 256: every SM has work already
+    (33_792, 132, 256),      # exactly one 256-thread block per SM
+    (33_536, 132, 128),      # 131 blocks of 256 leave an SM idle; 262 of 128
+    (100, 132, 64),          # too few for any: the smallest block
+])
+def test_spread_shape_gives_every_sm_a_block(items, sms, block):
+    assert spread_shape(items, sms) == block
+
+
+def test_spread_block_keeps_the_cpu_block():
+    assert spread_block("cpu", 10_005) == BLOCK  # the CPU launch is unchanged (Warp's default block)
