@@ -16,7 +16,7 @@ from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepS
                                          emit_edge_work, finish_edge_listing, keep_vertex_list, list_may_cross,
                                          list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
-from .launching import launch_loop, loop_workers, spread_block, wave
+from .launching import launch_loop, spread, wave
 
 
 class CollisionPipeline:
@@ -168,8 +168,7 @@ class CollisionPipeline:
         self.motion.list_due = self.list_due
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
         self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
-        self.start_workers = loop_workers(dev, n)  # begin_step: a thread per body on a GPU
-        self.start_block = spread_block(dev, n)
+        self.start_wave = spread(dev, n)  # begin_step: a thread per body on a GPU
         self.pass_start = self.step_start(state.f, state.t, wp.zeros(2, dtype=wp.int32, device=dev))
         self.diagnostics_on = False
         self.diag = Diagnostics()
@@ -345,7 +344,7 @@ class CollisionPipeline:
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
         launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, halt],
-                    self.model.device, self.start_workers, self.start_block)
+                    self.model.device, *self.start_wave)
         wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch

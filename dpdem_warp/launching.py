@@ -14,7 +14,7 @@ WARPS_PER_SM = 64  # resident warps of an SM at most (2,048 threads: sm_80, sm_9
 BLOCKS_PER_SM = 32  # resident blocks of an SM at most (sm_80, sm_90)
 WAVE_BLOCKS = (256, 128)  # threads per block a one-wave launch may take, largest first (Warp compiles a
 # module once per block size it is launched with: two sizes, two compiles)
-SPREAD_BLOCKS = (256, 128, 64)  # threads per block a thread-per-item launch may take (spread_block)
+SPREAD_BLOCKS = (256, 128, 64)  # threads per block a thread-per-item launch may take (spread)
 
 
 def loop_workers(device, items: int) -> int:
@@ -33,19 +33,20 @@ def spread_shape(items: int, sms: int) -> int:
     return SPREAD_BLOCKS[-1]
 
 
-def spread_block(device, items: int) -> int:
-    """spread_shape on a GPU, so that a small scene's per-body kernels (a long dependent chain
-    per thread: the integration) run on all SMs with few warps each, not on a third of them with
-    eight (1e4 bodies in 256-thread blocks: 40 of the H100's 132 SMs); BLOCK on the CPU."""
-    d = wp.get_device(device)
-    return spread_shape(items, d.sm_count) if d.is_cuda else BLOCK
-
-
 class Wave(NamedTuple):
     """One wave of a looping launch: `threads` in all, in blocks of `block`."""
 
     threads: int
     block: int
+
+
+def spread(device, items: int) -> Wave:
+    """The launch of a thread-per-item kernel over `items` (loop_workers), on a GPU in blocks of
+    spread_shape, so that a small scene's per-body kernels (a long dependent chain per thread:
+    the integration) run on all SMs with few warps each, not on a third of them with eight (1e4
+    bodies in 256-thread blocks: 40 of the H100's 132 SMs); on the CPU one thread, BLOCK."""
+    d = wp.get_device(device)
+    return Wave(loop_workers(device, items), spread_shape(items, d.sm_count) if d.is_cuda else BLOCK)
 
 
 def wave_shape(registers: int) -> tuple[int, int]:

@@ -13,7 +13,7 @@ from .collision import CollisionPipeline
 from .kernels import contact as kc
 from .kernels.block_control import report_block
 from .kernels.integration import integrate_bodies
-from .launching import launch_loop, loop_workers, spread_block
+from .launching import launch_loop, spread
 from .timestep import choose_time_step, contact_time_step
 
 
@@ -80,8 +80,7 @@ class Simulator:
         self.start = self.collision.step_start(state.f, state.t, self.step_counter)
         # one thread per body on a GPU: 8 blocks per SM looping over the bodies took 43 µs against
         # 37 µs at 1e4 and 1e5 bodies (H200, benchmarks/results/h200_0646957_vs_5f5be79.json)
-        self.integrate_workers = loop_workers(self.device, model.n_bodies)
-        self.integrate_block = spread_block(self.device, model.n_bodies)  # on every SM at 1e4 too
+        self.integrate_wave = spread(self.device, model.n_bodies)  # on every SM at 1e4 too
         self.steps_done = 0
         self.use_graph = wp.get_device(self.device).is_cuda if use_graph is None else use_graph
         self.block_steps = max(2, 2 * (int(block_steps) // 2))  # even: the history buffers swap each step
@@ -142,7 +141,7 @@ class Simulator:
         launch_loop(integrate_bodies, self.model.n_bodies,
                     [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors,
                      self.collision.motion, self.collision.never if halt is None else halt],
-                    self.device, self.integrate_workers, self.integrate_block)
+                    self.device, *self.integrate_wave)
 
     def step(self) -> None:
         """One step, launched directly (no graph); call check() to surface errors."""

@@ -6,7 +6,7 @@ import pytest
 import warp as wp
 
 from dpdem_warp.kernels.contact import edge_contact_forces, vertex_contact_forces
-from dpdem_warp.launching import BLOCK, WARPS_PER_SM, spread_block, spread_shape, wave, wave_shape
+from dpdem_warp.launching import BLOCK, WARPS_PER_SM, Wave, spread, spread_shape, wave, wave_shape
 
 
 @pytest.mark.parametrize("registers, shape", [
@@ -48,5 +48,5 @@ def test_spread_shape_gives_every_sm_a_block(items, sms, block):
     assert spread_shape(items, sms) == block
 
 
-def test_spread_block_keeps_the_cpu_block():
-    assert spread_block("cpu", 10_005) == BLOCK  # the CPU launch is unchanged (Warp's default block)
+def test_spread_keeps_the_cpu_launch():
+    assert spread("cpu", 10_005) == Wave(1, BLOCK)  # one thread looping, Warp's default block, as before
