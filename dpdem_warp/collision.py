@@ -12,7 +12,8 @@ import warp as wp
 from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
-from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepStart, begin_step, count_edge_pairs,
+from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepGate, StepStart, begin_step,
+                                         count_edge_pairs,
                                          emit_edge_work, finish_edge_listing, keep_vertex_list, list_may_cross,
                                          list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
@@ -168,6 +169,7 @@ class CollisionPipeline:
         self.motion.list_due = self.list_due
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
         self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
+        self.ungated = self.step_gate(self.never, self.never, -1, True)  # a step that runs: direct, or a pass alone
         self.start_wave = spread(dev, n)  # begin_step: a thread per body on a GPU
         self.pass_start = self.step_start(state.f, state.t, wp.zeros(2, dtype=wp.int32, device=dev))
         self.diagnostics_on = False
@@ -320,7 +322,16 @@ class CollisionPipeline:
         out.f, out.t, out.step = f, t, step
         return out
 
-    def contact(self, bodies, law, halt=None, start: StepStart | None = None) -> None:
+    def step_gate(self, halt, skip, step: int, lists: bool) -> StepGate:
+        """The gate of a step (contact_candidates.StepGate): `step` >= 0 is its place in a captured
+        block, whose begin_step sets `halt` ([1] int32) from the skin trigger, `skip` ([1] int32,
+        the steps a launch passes over) and, unless `lists`, the list and keep flags; -1: a step
+        not gated, whose kernels read `halt` as given."""
+        g = StepGate()
+        g.halt, g.skin_used, g.skip, g.step, g.lists = halt, self.motion.skin_used, skip, int(step), int(lists)
+        return g
+
+    def contact(self, bodies, law, gate: StepGate | None = None, start: StepStart | None = None) -> None:
         """Add this step's contact forces to the bodies; swaps the history buffers. The
         sub-contact list is made first when flagged; every step tests the listed crossing edge
         pairs exactly, screens the listed vertex sub-contacts and evaluates those that pass. On a
@@ -328,24 +339,28 @@ class CollisionPipeline:
         family (count, planes, forces); the edge forces wait for the screen, which zeroes the
         pairs' stiffness sums, and the two join before the step goes on.
         The listing and the keep of a list (its vertex family copied into the other side) sit in
-        one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
+        one conditional node, first in the pass, on the or of their flags (ListFlags), where the
+        gate has `lists` (a gated step without it stops instead while either is due): a step that
         does neither pays for one node whose flag is down (5.0 µs on the H100,
         benchmarks/graph_nodes.py), where the keep in a conditional node of its own after the
         pass cost a second 5.0 µs. An if-else node holding the whole pass in each branch cost
         12.5 µs (docs/model-notes.md). Before it, begin_step zeroes the bodies' forces and
         torques, advances the step counter and empties the queues the pass fills.
-        halt: a [1] int32 device flag; while it is up the pass does nothing (every kernel returns
-        at once: a captured block's step after the skin trigger, simulator.Simulator); None: never.
+        gate: whether the step runs (StepGate; begin_step decides, and while its halt flag is up
+        every kernel returns at once: a captured block's step after the skin trigger,
+        simulator.Simulator); None: always, with the listing's node.
         start: the forces to zero and the counter to advance (the simulator's step; None: the
         bodies' forces and a counter of the pipeline's own, for a pass run alone)."""
-        halt = self.never if halt is None else halt
+        gate = self.ungated if gate is None else gate
+        halt = gate.halt
         start = self.pass_start if start is None else start
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, halt],
+        launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, gate],
                     self.model.device, *self.start_wave)
-        wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
+        if gate.lists:
+            wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch
         side = self.vertex_stream

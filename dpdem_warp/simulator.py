@@ -93,6 +93,9 @@ class Simulator:
         self._graph_rebuild = {}  # per history parity (the side the rebuild carries): its captured graph or None
         self._rebuild_pending = False
         self._block_report = wp.zeros(2, dtype=wp.int32, device=self.device)  # rebuild flag, step counter
+        self._halt = wp.zeros(1, dtype=wp.int32, device=self.device)  # a captured step's gate (begin_step sets it)
+        self._skip = wp.zeros(1, dtype=wp.int32, device=self.device)  # the block's steps a launch passes over
+        self._graph_parity = self.collision.parity  # the history side a captured block starts from
         self.collision.rebuild(state, self.bodies)
         self.check()
 
@@ -106,25 +109,27 @@ class Simulator:
         handing the run back: they may have been set from outside; a step after a direct step or
         a rebuild needs none, the integration or the rebuild having checked them)."""
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True, check=check)
-        self._launch_forces_and_motion(self.collision.never)
+        self._launch_forces_and_motion(self.collision.ungated)
 
-    def _launch_captured_step(self, gated: bool) -> None:
-        """One step of a captured block. Gated, it runs while no body has moved past the pair
-        list's trigger since the rebuild (Motion.skin_used): once one has, every kernel of it and
-        of the rest of the block returns at once (their `halt` flag), and _run_block rebuilds
-        and launches those steps directly (kernels/block_control.py). Ungated, the rebuild waits
-        for the block's end."""
-        self._launch_forces_and_motion(self.collision.motion.skin_used if gated else self.collision.never)
+    def _launch_captured_step(self, gated: bool, k: int) -> None:
+        """Step k of a captured block. Gated (contact_candidates.StepGate), it runs while no body
+        has moved past the pair list's trigger since the rebuild (Motion.skin_used), from the
+        block's step `skip` on: once one stops, every kernel of it and of the rest of the block
+        returns at once, and _run_captured_block rebuilds and launches the block again past the
+        steps done. Ungated, the rebuild waits for the block's end."""
+        c = self.collision
+        self._launch_forces_and_motion(c.step_gate(self._halt, self._skip, k, True) if gated else c.ungated)
 
-    def _launch_forces_and_motion(self, halt) -> None:
-        """The step's force phases and integration; none of them acts while halt[0] != 0. The
-        contact pass (whose first kernel zeroes the forces and advances the step counter) and the
-        integration (which checks the poses it writes against the lists' references) read the
-        flag in their kernels; the extra phases, whose kernels do not, sit in a conditional node
-        on it when it can rise. Where a conditional node held the whole step, its body running
-        cost 9.1 µs against 1.3 for a kernel alone (H100, benchmarks/graph_nodes.py,
-        docs/model-notes.md)."""
-        self.collision.contact(self.bodies, self.law, halt, self.start)
+    def _launch_forces_and_motion(self, gate) -> None:
+        """The step's force phases and integration; none of them acts while the gate's halt flag
+        is up. The contact pass (whose first kernel decides the gate, zeroes the forces and
+        advances the step counter) and the integration (which checks the poses it writes against
+        the lists' references) read the flag in their kernels; the extra phases, whose kernels do
+        not, sit in a conditional node on it when it can rise. Where a conditional node held the
+        whole step, its body running cost 9.1 µs against 1.3 for a kernel alone (H100,
+        benchmarks/graph_nodes.py, docs/model-notes.md)."""
+        self.collision.contact(self.bodies, self.law, gate, self.start)
+        halt = gate.halt
         if self.phases and halt is not self.collision.never:
             wp.capture_if(halt, on_false=self._apply_phases)
         else:
@@ -137,7 +142,8 @@ class Simulator:
 
     def integrate(self, halt=None) -> None:
         """Advance the bodies one step with the forces and torques they hold (launch only);
-        halt: as _launch_forces_and_motion (None: always)."""
+        halt: a [1] int32 flag, nothing while it is up (a step's gate, _launch_forces_and_motion;
+        None: always)."""
         launch_loop(integrate_bodies, self.model.n_bodies,
                     [self.bodies, self.model.inertia, self.gravity, self.dt, self.step_counter, self.collision.errors,
                      self.collision.motion, self.collision.never if halt is None else halt],
@@ -150,35 +156,51 @@ class Simulator:
 
     def _run_block(self) -> None:
         if self.use_graph:
-            if self._graph is None:
-                parity = self.collision.parity
-                try:
-                    self._graph = self._capture_block(gated=True)
-                except RuntimeError as err:  # no conditional node inside another on this driver
-                    self.collision.parity = parity
-                    warnings.warn(f"captured blocks run without the per-step rebuild gate ({err}): after the "
-                                  "skin trigger the pair-list rebuild waits for the block's end (see "
-                                  "kernels/block_control.py); lower block_steps to shorten the wait")
-                    self._graph = self._capture_block(gated=False)
-            if self._rebuild_pending:
-                self._rebuild_now()
-            wp.capture_launch(self._graph)
-            rebuild, counter = (int(v) for v in self._block_report.numpy())
-            self._rebuild_pending = bool(rebuild)
-            ran = counter - self.steps_done
-            if not 0 <= ran <= self.block_steps:
-                raise SimulationError(f"the device ran {ran} steps of a {self.block_steps}-step block: its step "
-                                      f"counter ({counter}) and steps_done ({self.steps_done}) disagree")
-            if ran < self.block_steps:  # stopped at the skin trigger: rebuild, then the rest directly
-                self.collision.parity = (self.collision.parity + ran) % 2  # the history side of step `ran`
-                self._rebuild_now()
-                self._rebuild_pending = False
-                for _ in range(self.block_steps - ran):
-                    self._launch_step(check=False)
+            self._run_captured_block()
         else:
             for k in range(self.block_steps):
                 self._launch_step(check=k == 0)
         self.steps_done += self.block_steps
+
+    def _run_captured_block(self) -> None:
+        """One block by its graph. Where a launch stops at the skin trigger, the host rebuilds and
+        launches the graph again past the steps done (StepGate.skip): the steps passed over cost
+        their nodes alone (each kernel returns at once), where before the rest of the block ran as
+        direct steps."""
+        if self._graph is None:
+            parity = self.collision.parity
+            try:
+                self._graph = self._capture_block(gated=True)
+            except RuntimeError as err:  # no conditional node inside another on this driver
+                self.collision.parity = parity
+                warnings.warn(f"captured blocks run without the per-step rebuild gate ({err}): after the "
+                              "skin trigger the pair-list rebuild waits for the block's end (see "
+                              "kernels/block_control.py); lower block_steps to shorten the wait")
+                self._graph = self._capture_block(gated=False)
+            self._graph_parity = parity
+        done = 0  # the block's steps done
+        while True:
+            rebuilt = self._rebuild_pending
+            if rebuilt:
+                self.collision.parity = (self._graph_parity + done) % 2  # the side step `done` reads
+                self._rebuild_now()
+            self._skip.fill_(done)
+            wp.capture_launch(self._graph)
+            rebuild, counter = (int(v) for v in self._block_report.numpy())
+            ran = counter - self.steps_done - done
+            if not 0 <= ran <= self.block_steps - done:
+                raise SimulationError(f"the device ran {ran} steps of a {self.block_steps}-step block past its "
+                                      f"step {done}: its step counter ({counter}) and steps_done "
+                                      f"({self.steps_done}) disagree")
+            done += ran
+            self._rebuild_pending = bool(rebuild)
+            if done == self.block_steps:
+                self.collision.parity = self._graph_parity  # an even block: the side it started from
+                return
+            if not self._rebuild_pending or ran == 0 and done > 0 and rebuilt:
+                raise SimulationError(f"a captured block stopped at its step {done} of {self.block_steps} "
+                                      + ("with no rebuild flagged" if not self._rebuild_pending else
+                                         "again right after a rebuild (the skin trigger stays up)"))
 
     def _capture_block(self, gated: bool):
         """A block of steps as a graph (_launch_captured_step), the block's report last; first
@@ -186,8 +208,8 @@ class Simulator:
         poses it writes)."""
         with wp.ScopedCapture(device=self.device) as cap:
             self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
-            for _ in range(self.block_steps):
-                self._launch_captured_step(gated)
+            for k in range(self.block_steps):
+                self._launch_captured_step(gated, k)
             wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
                       device=self.device)
         return cap.graph

@@ -610,23 +610,52 @@ class StepStart:
     step: wp.array(dtype=wp.int32)  # [2]: [0] the index of the step in progress, [1] the steps done
 
 
+@wp.struct
+class StepGate:
+    """Whether a step runs (begin_step decides for a step of a captured block; its later kernels
+    read `halt`). A gated step stops while a body is past the pair list's skin trigger (the
+    rebuild runs between launches), while it lies before `skip` (a block launched again past the
+    steps done), and, without the listing's conditional node (lists = 0), while a list or a keep
+    is due, which the host then runs as direct steps (dpdem_warp.simulator)."""
+
+    halt: wp.array(dtype=wp.int32)  # [1] 1: the step does nothing; set by a gated step's begin_step, else given
+    skin_used: wp.array(dtype=wp.int32)  # [1] broad_phase.Motion.skin_used
+    skip: wp.array(dtype=wp.int32)  # [1] the block's steps a launch passes over
+    step: int  # the step's place in its captured block; -1: not gated (halt given: direct steps)
+    lists: int  # 1: the step holds the listing's conditional node; 0: it stops while a list or keep is due
+
+
+@wp.func
+def step_stops(gate: StepGate, flags: ListFlags) -> bool:
+    """A gated step's decision (StepGate); a step not gated reads its given flag."""
+    if gate.step < 0:
+        return gate.halt[0] != 0
+    return gate.skin_used[0] != 0 or gate.step < gate.skip[0] or (
+        gate.lists == 0 and (flags.list_due[0] != 0 or flags.keep_due[0] != 0))
+
+
 @wp.kernel
-def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork,
-               halt: wp.array(dtype=wp.int32), workers: int):
-    """First in a step (`workers` threads over the bodies, launching.launch_loop): the bodies'
-    force and torque zeroed; thread 0 also advances the step counter (start.step: [0] = this
-    step's index, the steps done before it; [1] = the steps done with it), sets either =
-    list_due or keep_due (the motion check raised list_due as the last step's bodies were
-    integrated, or a direct step's check did, before this launch), and empties this step's edge
-    family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the queue
-    of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen and
-    the count, which fill them with atomics. It replaces three nodes of the step (the force
+def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork, gate: StepGate,
+               workers: int):
+    """First in a step (`workers` threads over the bodies, launching.launch_loop): whether the step
+    runs (step_stops, each thread alike; thread 0 sets a gated step's halt flag, which the step's
+    later kernels read: a flag no kernel of the step raises, where the skin flag itself, which the
+    integration raises, let a GPU's later blocks of that integration see it raised and skip their
+    bodies); the bodies' force and torque zeroed; thread 0 also advances the step counter
+    (start.step: [0] = this step's index, the steps done before it; [1] = the steps done with it),
+    sets either = list_due or keep_due (the motion check raised list_due as the last step's bodies
+    were integrated, or a direct step's check did, before this launch), and empties this step's
+    edge family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the
+    queue of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen
+    and the count, which fill them with atomics. It replaces three nodes of the step (the force
     zeroing, the pass start, the step counter); the motion check went into the integration.
-    While halt[0] != 0 (a captured block's step after the skin trigger) the step does nothing:
-    either = 0, the forces stay those of the last step that ran (the loads a user reads), and
-    every later kernel of the step returns at once."""
+    A step that stops does nothing: either = 0, the forces stay those of the last step that ran
+    (the loads a user reads), and every later kernel of the step returns at once."""
     i = wp.tid()
-    if halt[0] != 0:
+    stop = step_stops(gate, flags)
+    if i == 0 and gate.step >= 0:
+        gate.halt[0] = wp.where(stop, 1, 0)
+    if stop:
         if i == 0:
             flags.either[0] = 0
         return

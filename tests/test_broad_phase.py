@@ -240,19 +240,51 @@ def closing_cubes(device, use_graph: bool, speed: float = 5.0, steps: int = 200)
     return sim
 
 
-def test_captured_block_rebuilds_at_the_skin_trigger(device):
+def test_captured_block_rebuilds_at_the_skin_trigger(device, monkeypatch):
     """A captured block (CPU graphs here, CUDA graphs on a GPU) stops at the step where a body
-    passes the skin trigger; the host rebuilds and launches the rest of the block directly, as
-    direct launches rebuild within the step. Before that, the rebuild waited for the block's
-    end: these cubes passed into each other unseen (3.8 cm of overlap, speed unchanged). Now
-    both schedules bounce them (restitution 0.5) and end in the same state: on the CPU bit for
-    bit, on CUDA to 1e-12 m (the order of the atomics differs)."""
-    direct, captured = (closing_cubes(device, g) for g in (False, True))
+    passes the skin trigger; the host rebuilds and launches the block again past the steps done,
+    as direct launches rebuild within the step. Before the gate, the rebuild waited for the
+    block's end: these cubes passed into each other unseen (3.8 cm of overlap, speed unchanged).
+    Now both schedules bounce them (restitution 0.5) and end in the same state: on the CPU bit
+    for bit, on CUDA to 1e-12 m (the order of the atomics differs), with the same listings. The
+    trigger fires 9 times in the 200 steps: each stop is a rebuild and a launch of the same
+    graph, with no direct step (until the twenty-first session the rest of the block ran as
+    direct steps, 3.5 times a captured one's time in the 1e4 pile on the H100)."""
+    direct = closing_cubes(device, False)
+    launched = []
+    monkeypatch.setattr(Simulator, "_launch_step", lambda self, check=True: launched.append(check))
+    captured = closing_cubes(device, True)
     assert captured.steps_done == direct.steps_done == 200
     v = direct.state.v.numpy()
     assert v[0, 0] < -2.0 and v[1, 0] > 2.0  # they bounced
     assert_same_motion(direct, captured, device)
-    assert captured.collision.n_rebuilds == 1
+    assert captured.collision.n_rebuilds == 9 and launched == []
+    assert int(captured.collision.lists_made.numpy()[0]) == int(direct.collision.lists_made.numpy()[0])
+
+
+@pytest.mark.skipif(wp.get_cuda_device_count() == 0, reason="a race of a GPU's blocks: needs CUDA")
+def test_the_skin_trigger_does_not_stop_the_step_that_raised_it():
+    """The integration raises the skin flag as it checks the poses it writes; a captured step's
+    kernels stop on a flag that only its first kernel sets (StepGate.halt). When they read the
+    skin flag itself, the integration's blocks that started after one had raised it skipped their
+    bodies in that step. 200,000 cubes apart from each other, all at 5 m/s, pass the trigger in
+    the same step; the integration takes about three waves of blocks on an H100, so later waves
+    would start after the first raised the flag. Captured and direct runs agree to 1e-12 m."""
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
+    m = b.add_material(Material("soft ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.5))
+    cube = shapes.box((0.1, 0.1, 0.1), 0.005)
+    side = 450
+    for k in range(200_000):
+        b.add_body(cube, m, position=(0.5 * (k % side), 0.5 * (k // side), 0.0), velocity=(5.0, 0.0, 0.0))
+    runs = []
+    for use_graph in (False, True):
+        model, state = b.finalize("cuda:0")
+        sim = Simulator(model, state, reference_speed=10.0, skin=0.01, rebuild_interval=40, block_steps=40,
+                        use_graph=use_graph)
+        sim.run(40)
+        runs.append(sim)
+    assert runs[1].collision.n_rebuilds >= 1  # the trigger stopped the captured block
+    assert_same_motion(*runs, device="cuda:0")
 
 
 def test_captured_block_without_the_gate_warns(monkeypatch):
@@ -262,11 +294,11 @@ def test_captured_block_without_the_gate_warns(monkeypatch):
     calls = {"n": 0}
     gated = Simulator._launch_captured_step
 
-    def fail_second(self, gate):
+    def fail_second(self, gate, k):
         calls["n"] += 1
         if gate and calls["n"] == 2:  # after one gated step, which flipped the side
             raise RuntimeError("nested conditional nodes unsupported (test)")
-        gated(self, gate)
+        gated(self, gate, k)
     monkeypatch.setattr(Simulator, "_launch_captured_step", fail_second)
     with pytest.warns(UserWarning, match="rebuild gate"):
         late = closing_cubes("cpu", True)
