@@ -118,7 +118,7 @@ class Simulator:
         returns at once, and _run_captured_block rebuilds and launches the block again past the
         steps done. Ungated, the rebuild waits for the block's end."""
         c = self.collision
-        self._launch_forces_and_motion(c.step_gate(self._halt, self._skip, k, True) if gated else c.ungated)
+        self._launch_forces_and_motion(c.step_gate(self._halt, self._skip, k) if gated else c.ungated)
 
     def _launch_forces_and_motion(self, gate) -> None:
         """The step's force phases and integration; none of them acts while the gate's halt flag

@@ -5,7 +5,7 @@ blocks. Once a body has moved past the pair list's trigger (broad_phase.Motion.s
 by the rebuild), the list no longer bounds which pairs may touch: each kernel of a block's steps
 returns at once while that flag is up (their `halt` argument; the extra force phases sit in a
 conditional node on it), so the block stops there, and the host rebuilds and launches the
-block's remaining steps directly (their rebuild decided within each step). A captured run thus
+block's graph again past the steps done (contact_candidates.StepGate). A captured run thus
 rebuilds at the same step as a direct one. Before, the rebuild waited for the block's end, and
 bodies closing fast could pass into each other unseen (tests/test_broad_phase.py)."""
 import warp as wp
