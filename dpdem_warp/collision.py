@@ -13,9 +13,9 @@ from .kernels import broad_phase as bp
 from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, contact_diagnostics,
                                edge_contact_forces, vertex_contact_forces)
 from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepGate, StepStart, begin_step,
-                                         count_edge_pairs,
-                                         emit_edge_work, finish_edge_listing, keep_vertex_list, list_may_cross,
-                                         list_sub_contacts, planes_edge_pairs, screen_vertex_entries)
+                                         count_edge_pairs, emit_edge_work, finish_edge_listing, keep_vertex_list,
+                                         list_may_cross, list_sub_contacts, planes_edge_pairs,
+                                         screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, spread, wave
 
