@@ -95,7 +95,6 @@ class Simulator:
         self._block_report = wp.zeros(2, dtype=wp.int32, device=self.device)  # rebuild flag, step counter
         self._halt = wp.zeros(1, dtype=wp.int32, device=self.device)  # a captured step's gate (begin_step sets it)
         self._skip = wp.zeros(1, dtype=wp.int32, device=self.device)  # the block's steps a launch passes over
-        self._graph_parity = self.collision.parity  # the history side a captured block starts from
         self.collision.rebuild(state, self.bodies)
         self.check()
 
@@ -177,14 +176,15 @@ class Simulator:
                               "skin trigger the pair-list rebuild waits for the block's end (see "
                               "kernels/block_control.py); lower block_steps to shorten the wait")
                 self._graph = self._capture_block(gated=False)
-            self._graph_parity = parity
+        start = self.collision.parity  # a block starts on the side it was captured from (it is even)
         done = 0  # the block's steps done
         while True:
             rebuilt = self._rebuild_pending
             if rebuilt:
-                self.collision.parity = (self._graph_parity + done) % 2  # the side step `done` reads
+                self.collision.parity = (start + done) % 2  # the side step `done` reads
                 self._rebuild_now()
-            self._skip.fill_(done)
+            if done:
+                self._skip.fill_(done)
             wp.capture_launch(self._graph)
             rebuild, counter = (int(v) for v in self._block_report.numpy())
             ran = counter - self.steps_done - done
@@ -195,9 +195,11 @@ class Simulator:
             done += ran
             self._rebuild_pending = bool(rebuild)
             if done == self.block_steps:
-                self.collision.parity = self._graph_parity  # an even block: the side it started from
+                self.collision.parity = start
+                if ran != done:  # launched again past its steps: the next block from its start
+                    self._skip.zero_()
                 return
-            if not self._rebuild_pending or ran == 0 and done > 0 and rebuilt:
+            if not self._rebuild_pending or ran == 0 and rebuilt:
                 raise SimulationError(f"a captured block stopped at its step {done} of {self.block_steps} "
                                       + ("with no rebuild flagged" if not self._rebuild_pending else
                                          "again right after a rebuild (the skin trigger stays up)"))

@@ -222,19 +222,20 @@ def test_a_pose_set_from_outside_is_checked_before_the_next_step():
     assert_same_motion(*runs, device="cpu")
 
 
-def closing_cubes(device, use_graph: bool, speed: float = 5.0, steps: int = 200):
+def closing_cubes(device, use_graph: bool, speed: float = 5.0, steps: int = 200, block: int | None = None):
     """Two 0.1 m cubes (r = 5 mm) in free space closing at 2 × 5 m/s, 10.2 cm of air apart and
     2 mm beyond the pair list's reach (bounding spheres + a 1 cm skin): the skin trigger fires
-    after 16 steps, they touch after about 137 and bounce; one block of `steps` steps (the
-    interval too), captured or launched step by step."""
+    after 16 steps, they touch after about 137 and bounce; blocks of `block` steps (the interval
+    too; None: one block of `steps`), captured or launched step by step."""
     b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
     m = b.add_material(Material("soft ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.5))  # dt 62 µs
     cube = shapes.box((0.1, 0.1, 0.1), 0.005)
     b.add_body(cube, m, position=(-0.0975, 0.0, 0.0), velocity=(speed, 0.0, 0.0))
     b.add_body(cube, m, position=(0.0975, 0.0, 0.0), velocity=(-speed, 0.0, 0.0))
     model, state = b.finalize(device)
-    sim = Simulator(model, state, reference_speed=2.0 * speed, skin=0.01, rebuild_interval=steps,
-                    block_steps=steps, use_graph=use_graph)
+    block = block or steps
+    sim = Simulator(model, state, reference_speed=2.0 * speed, skin=0.01, rebuild_interval=block,
+                    block_steps=block, use_graph=use_graph)
     assert pair_set(sim) == set()
     sim.run(steps)
     return sim
@@ -249,17 +250,19 @@ def test_captured_block_rebuilds_at_the_skin_trigger(device, monkeypatch):
     for bit, on CUDA to 1e-12 m (the order of the atomics differs), with the same listings. The
     trigger fires 9 times in the 200 steps: each stop is a rebuild and a launch of the same
     graph, with no direct step (until the twenty-first session the rest of the block ran as
-    direct steps, 3.5 times a captured one's time in the 1e4 pile on the H100)."""
+    direct steps, 3.5 times a captured one's time in the 1e4 pile on the H100). In blocks of 40,
+    a block after one launched again starts from its first step."""
     direct = closing_cubes(device, False)
     launched = []
     monkeypatch.setattr(Simulator, "_launch_step", lambda self, check=True: launched.append(check))
-    captured = closing_cubes(device, True)
-    assert captured.steps_done == direct.steps_done == 200
-    v = direct.state.v.numpy()
-    assert v[0, 0] < -2.0 and v[1, 0] > 2.0  # they bounced
-    assert_same_motion(direct, captured, device)
-    assert captured.collision.n_rebuilds == 9 and launched == []
-    assert int(captured.collision.lists_made.numpy()[0]) == int(direct.collision.lists_made.numpy()[0])
+    for block in (200, 40):
+        captured = closing_cubes(device, True, block=block)
+        assert captured.steps_done == direct.steps_done == 200
+        v = direct.state.v.numpy()
+        assert v[0, 0] < -2.0 and v[1, 0] > 2.0  # they bounced
+        assert_same_motion(direct, captured, device)
+        assert captured.collision.n_rebuilds == 9 and launched == []
+        assert int(captured.collision.lists_made.numpy()[0]) == int(direct.collision.lists_made.numpy()[0])
 
 
 @pytest.mark.skipif(wp.get_cuda_device_count() == 0, reason="a race of a GPU's blocks: needs CUDA")
