@@ -96,7 +96,10 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
                list_margin_max=getattr(c, "list_margin_max", None), list_horizon_s=getattr(c, "list_horizon", None))
     lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
     rebuilds0 = c.n_rebuilds
+    launches0 = dict(getattr(sim, "graph_launches", {}))
     res["step_graph_s"] = timed(sim._run_block, repeats, device) / sim.block_steps
+    if launches0:  # captured launches while timing, of the lean graph and the full one (absent before 2026-12-14)
+        res["graph_launches"] = {k: sim.graph_launches[k] - v for k, v in launches0.items()}
     if sim.use_graph:  # rebuilds between blocks, counted on the host (interval or skin trigger)
         res["rebuilds_per_step"] = (c.n_rebuilds - rebuilds0) / (repeats * sim.block_steps)
     if hasattr(c, "lists_made"):  # sub-contact lists made per step while timing (rebuilds and motion)

@@ -169,7 +169,7 @@ class CollisionPipeline:
         self.motion.list_due = self.list_due
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
         self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
-        self.ungated = self.step_gate(self.never, self.never, -1)  # a step that runs: direct, or a pass alone
+        self.ungated = self.step_gate(self.never, self.never, -1, True)  # a step that runs: direct, or a pass alone
         self.start_wave = spread(dev, n)  # begin_step: a thread per body on a GPU
         self.pass_start = self.step_start(state.f, state.t, wp.zeros(2, dtype=wp.int32, device=dev))
         self.diagnostics_on = False
@@ -322,12 +322,13 @@ class CollisionPipeline:
         out.f, out.t, out.step = f, t, step
         return out
 
-    def step_gate(self, halt, skip, step: int) -> StepGate:
+    def step_gate(self, halt, skip, step: int, lists: bool) -> StepGate:
         """The gate of a step (contact_candidates.StepGate): `step` >= 0 is its place in a captured
-        block, whose begin_step sets `halt` ([1] int32) from the skin trigger and `skip` ([1] int32,
-        the steps a launch passes over); -1: a step not gated, whose kernels read `halt` as given."""
+        block, whose begin_step sets `halt` ([1] int32) from the skin trigger, `skip` ([1] int32,
+        the steps a launch passes over) and, unless `lists` (the step holds the listing's node),
+        the list and keep flags; -1: a step not gated, whose kernels read `halt` as given."""
         g = StepGate()
-        g.halt, g.skin_used, g.skip, g.step = halt, self.motion.skin_used, skip, int(step)
+        g.halt, g.skin_used, g.skip, g.step, g.lists = halt, self.motion.skin_used, skip, int(step), int(lists)
         return g
 
     def contact(self, bodies, law, gate: StepGate | None = None, start: StepStart | None = None) -> None:
@@ -338,7 +339,8 @@ class CollisionPipeline:
         family (count, planes, forces); the edge forces wait for the screen, which zeroes the
         pairs' stiffness sums, and the two join before the step goes on.
         The listing and the keep of a list (its vertex family copied into the other side) sit in
-        one conditional node, first in the pass, on the or of their flags (ListFlags): a step that
+        one conditional node, first in the pass, on the or of their flags (ListFlags), where the
+        gate has `lists` (a gated step without it stops instead while either is due): a step that
         does neither pays for one node whose flag is down (5.0 µs on the H100,
         benchmarks/graph_nodes.py), where the keep in a conditional node of its own after the
         pass cost a second 5.0 µs. An if-else node holding the whole pass in each branch cost
@@ -357,7 +359,8 @@ class CollisionPipeline:
         pairs = self.model.n_bodies * self.M
         launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, gate],
                     self.model.device, *self.start_wave)
-        wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
+        if gate.lists:
+            wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
         launch = self._launch
         side = self.vertex_stream

@@ -17,6 +17,10 @@ from .launching import launch_loop, spread
 from .timestep import choose_time_step, contact_time_step
 
 
+LISTING_STEPS = 2  # the first steps of a lean block, which hold the listing's conditional node (a rebuild
+# between blocks asks for a list at the first step, which the second keeps); its later steps stop where either is due
+
+
 class SimulationError(RuntimeError):
     """A run that cannot go on (NaN, buffer overflow); the message says where and what to change."""
 
@@ -92,9 +96,12 @@ class Simulator:
         self._graph = None
         self._graph_rebuild = {}  # per history parity (the side the rebuild carries): its captured graph or None
         self._rebuild_pending = False
-        self._block_report = wp.zeros(2, dtype=wp.int32, device=self.device)  # rebuild flag, step counter
+        self._block_report = wp.zeros(3, dtype=wp.int32, device=self.device)  # rebuild flag, step counter, lists
         self._halt = wp.zeros(1, dtype=wp.int32, device=self.device)  # a captured step's gate (begin_step sets it)
         self._skip = wp.zeros(1, dtype=wp.int32, device=self.device)  # the block's steps a launch passes over
+        self._lean_next = True  # start the next block on its lean graph (_run_captured_block)
+        self._lists_reported = None  # the sub-contact lists made by the end of the last captured launch
+        self.graph_launches = {"lean": 0, "full": 0}  # captured launches of each graph (_run_captured_block)
         self.collision.rebuild(state, self.bodies)
         self.check()
 
@@ -110,14 +117,17 @@ class Simulator:
         self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=True, check=check)
         self._launch_forces_and_motion(self.collision.ungated)
 
-    def _launch_captured_step(self, gated: bool, k: int) -> None:
+    def _launch_captured_step(self, gated: bool, k: int, lean: bool = False) -> None:
         """Step k of a captured block. Gated (contact_candidates.StepGate), it runs while no body
         has moved past the pair list's trigger since the rebuild (Motion.skin_used), from the
         block's step `skip` on: once one stops, every kernel of it and of the rest of the block
-        returns at once, and _run_captured_block rebuilds and launches the block again past the
-        steps done. Ungated, the rebuild waits for the block's end."""
+        returns at once, and _run_captured_block rebuilds and launches a block again past the
+        steps done. Lean, a step past the first LISTING_STEPS holds no listing's conditional node
+        (5.0 µs on the H100 with its flag down, benchmarks/graph_nodes.py) and stops while a list or
+        keep is due. Ungated, the rebuild waits for the block's end."""
         c = self.collision
-        self._launch_forces_and_motion(c.step_gate(self._halt, self._skip, k) if gated else c.ungated)
+        gate = c.step_gate(self._halt, self._skip, k, not lean or k < LISTING_STEPS) if gated else c.ungated
+        self._launch_forces_and_motion(gate)
 
     def _launch_forces_and_motion(self, gate) -> None:
         """The step's force phases and integration; none of them acts while the gate's halt flag
@@ -162,31 +172,37 @@ class Simulator:
         self.steps_done += self.block_steps
 
     def _run_captured_block(self) -> None:
-        """One block by its graph. Where a launch stops at the skin trigger, the host rebuilds and
-        launches the graph again past the steps done (StepGate.skip): the steps passed over cost
-        their nodes alone (each kernel returns at once), where before the rest of the block ran as
-        direct steps."""
+        """One block by its graphs: the lean one (LISTING_STEPS) unless the last block made a list
+        past its rebuilds' own, else the full one, whose every step holds the listing's node.
+        Where a launch stops (a body past the skin trigger; in the lean graph, a list or keep
+        due), the host rebuilds if flagged and launches the full graph past the steps done
+        (StepGate.skip): the steps passed over cost their nodes alone (each kernel returns at
+        once), where before the rest of the block ran as direct steps."""
         if self._graph is None:
             parity = self.collision.parity
             try:
-                self._graph = self._capture_block(gated=True)
+                self._graph = {lean: self._capture_block(True, lean) for lean in (False, True)}
             except RuntimeError as err:  # no conditional node inside another on this driver
                 self.collision.parity = parity
                 warnings.warn(f"captured blocks run without the per-step rebuild gate ({err}): after the "
                               "skin trigger the pair-list rebuild waits for the block's end (see "
                               "kernels/block_control.py); lower block_steps to shorten the wait")
-                self._graph = self._capture_block(gated=False)
+                self._graph = {False: self._capture_block(False, False)}
         start = self.collision.parity  # a block starts on the side it was captured from (it is even)
-        done = 0  # the block's steps done
+        lean = self._lean_next and True in self._graph
+        lists0 = self._lists_reported
+        done = rebuilds = 0  # the block's steps done, its rebuilds
         while True:
             rebuilt = self._rebuild_pending
             if rebuilt:
                 self.collision.parity = (start + done) % 2  # the side step `done` reads
                 self._rebuild_now()
+                rebuilds += 1
             if done:
                 self._skip.fill_(done)
-            wp.capture_launch(self._graph)
-            rebuild, counter = (int(v) for v in self._block_report.numpy())
+            wp.capture_launch(self._graph[lean])
+            self.graph_launches["lean" if lean else "full"] += 1
+            rebuild, counter, self._lists_reported = (int(v) for v in self._block_report.numpy())
             ran = counter - self.steps_done - done
             if not 0 <= ran <= self.block_steps - done:
                 raise SimulationError(f"the device ran {ran} steps of a {self.block_steps}-step block past its "
@@ -198,22 +214,25 @@ class Simulator:
                 self.collision.parity = start
                 if ran != done:  # launched again past its steps: the next block from its start
                     self._skip.zero_()
-                return
-            if not self._rebuild_pending or ran == 0 and rebuilt:
+                break
+            if not (lean or self._rebuild_pending) or ran == 0 and rebuilt:
                 raise SimulationError(f"a captured block stopped at its step {done} of {self.block_steps} "
                                       + ("with no rebuild flagged" if not self._rebuild_pending else
                                          "again right after a rebuild (the skin trigger stays up)"))
+            lean = False  # the rest of the block lists within its steps
+        # lean again after a block whose lists were its rebuilds' (the first of a run: unknown, lean)
+        self._lean_next = lists0 is None or self._lists_reported - lists0 <= rebuilds
 
-    def _capture_block(self, gated: bool):
+    def _capture_block(self, gated: bool, lean: bool):
         """A block of steps as a graph (_launch_captured_step), the block's report last; first
         the motion check of the poses the block starts from (each step's integration checks the
         poses it writes)."""
         with wp.ScopedCapture(device=self.device) as cap:
             self.collision.update_pairs(self.state, self.bodies, conditional_rebuild=False)
             for k in range(self.block_steps):
-                self._launch_captured_step(gated, k)
-            wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self._block_report],
-                      device=self.device)
+                self._launch_captured_step(gated, k, lean)
+            wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self.collision.lists_made,
+                                        self._block_report], device=self.device)
         return cap.graph
 
     def _rebuild_now(self) -> None:
@@ -306,6 +325,7 @@ class Simulator:
         # CUDA graphs run the pair-list rebuild between blocks when the last block flagged one
         self._rebuild_pending = bool(scalars.get("rebuild_pending", True))
         self._graph = None
+        self._lean_next, self._lists_reported = True, None  # the lists restored: the next block is lean
 
     def check(self) -> None:
         """Raise SimulationError on a NaN or a buffer overflow flagged by the device."""

@@ -297,11 +297,11 @@ def test_captured_block_without_the_gate_warns(monkeypatch):
     calls = {"n": 0}
     gated = Simulator._launch_captured_step
 
-    def fail_second(self, gate, k):
+    def fail_second(self, gate, *step):
         calls["n"] += 1
         if gate and calls["n"] == 2:  # after one gated step, which flipped the side
             raise RuntimeError("nested conditional nodes unsupported (test)")
-        gated(self, gate, k)
+        gated(self, gate, *step)
     monkeypatch.setattr(Simulator, "_launch_captured_step", fail_second)
     with pytest.warns(UserWarning, match="rebuild gate"):
         late = closing_cubes("cpu", True)

@@ -282,11 +282,12 @@ def test_the_side_a_step_writes_starts_with_empty_edge_lists(device, landed_pour
 
 
 def test_captured_blocks_list_as_direct_steps(device, landed_pour):
-    """The listing sits in a conditional node of the captured block (CPU graphs here, CUDA graphs
-    on a GPU): from one landed state, three captured blocks of 20 steps end where 60 directly
-    launched steps end. The two schedules may make a list a step apart (an interval rebuild waits
-    for the block's end), which changes nothing but the order of sums: positions agree to 1e-12 m
-    (round-off of ~1e-16 relative on ~1 m, grown over 60 steps of a contact network)."""
+    """The listing sits in a conditional node of a captured block's first steps (CPU graphs here,
+    CUDA graphs on a GPU); a later step of the lean graph stops where a list is due, and the
+    block goes on in the full graph, whose every step holds the node (simulator.LISTING_STEPS).
+    From one landed state, three captured blocks of 20 steps end where 60 directly launched steps
+    end, with the same lists: on the CPU bit for bit (before the gate the two could list a step
+    apart, and agreed to 1e-12 m), on CUDA to 1e-12 m (the atomics' order)."""
     arrays, scalars = landed_pour(device)
     out = []
     for use_graph in (True, False):
@@ -298,9 +299,11 @@ def test_captured_blocks_list_as_direct_steps(device, landed_pour):
         out.append((sim, int(sim.collision.lists_made.numpy()[0]) - lists0))
     (graph, lists_graph), (direct, lists_direct) = out
     assert graph.steps_done == direct.steps_done
-    assert 0 < lists_graph < 30 and 0 < lists_direct < 30  # lists are made, and kept
+    assert 0 < lists_graph == lists_direct < 30  # lists are made, and kept
     assert np.abs(direct.state.f.numpy()).max() > 1.0  # in contact
-    np.testing.assert_allclose(graph.state.x.numpy(), direct.state.x.numpy(), rtol=0, atol=1e-12)
+    launches = graph.graph_launches
+    assert launches["lean"] >= 1 and launches["lean"] + launches["full"] > 3  # a lean block stopped for a list
+    assert_same_motion(graph, direct, device)
     for sim, _ in out:  # in both schedules the last pass's edge entries are each on their pair's
         c = sim.collision  # list exactly once, and the lists hold nothing else
         h = c.hist[c.parity]
