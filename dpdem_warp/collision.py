@@ -17,7 +17,7 @@ from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepG
                                          list_may_cross, list_sub_contacts, planes_edge_pairs,
                                          screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
-from .launching import launch_loop, spread, wave
+from .launching import launch_loop, wave
 
 
 class CollisionPipeline:
@@ -170,7 +170,6 @@ class CollisionPipeline:
         self.errors = wp.zeros(N_ERR, dtype=wp.int32, device=dev)
         self.never = wp.zeros(1, dtype=wp.int32, device=dev)  # the halt flag of steps that always run (contact)
         self.ungated = self.step_gate(self.never, self.never, -1, True)  # a step that runs: direct, or a pass alone
-        self.start_wave = spread(dev, n)  # begin_step: a thread per body on a GPU
         self.pass_start = self.step_start(state.f, state.t, wp.zeros(2, dtype=wp.int32, device=dev))
         self.diagnostics_on = False
         self.diag = Diagnostics()
@@ -316,8 +315,8 @@ class CollisionPipeline:
 
     @staticmethod
     def step_start(f, t, step) -> StepStart:
-        """What the contact pass's first kernel sets back (begin_step): forces and torques [N],
-        [N m] zeroed, the step counter ([2] int32) advanced."""
+        """What the contact pass sets back: forces and torques [N], [N m] zeroed (by the screen),
+        the step counter ([2] int32) advanced (by begin_step)."""
         out = StepStart()
         out.f, out.t, out.step = f, t, step
         return out
@@ -344,8 +343,9 @@ class CollisionPipeline:
         does neither pays for one node whose flag is down (5.0 µs on the H100,
         benchmarks/graph_nodes.py), where the keep in a conditional node of its own after the
         pass cost a second 5.0 µs. An if-else node holding the whole pass in each branch cost
-        12.5 µs (docs/model-notes.md). Before it, begin_step zeroes the bodies' forces and
-        torques, advances the step counter and empties the queues the pass fills.
+        12.5 µs (docs/model-notes.md). Before it, begin_step (one thread) advances the step
+        counter and empties the queues the pass fills; the screen zeroes the bodies' forces and
+        torques, before every kernel that adds to them.
         gate: whether the step runs (StepGate; begin_step decides, and while its halt flag is up
         every kernel returns at once: a captured block's step after the skin trigger,
         simulator.Simulator); None: always.
@@ -357,8 +357,7 @@ class CollisionPipeline:
         geom = self.model.geometry
         h_in, h_out = self.hist[self.parity], self.hist[1 - self.parity]
         pairs = self.model.n_bodies * self.M
-        launch_loop(begin_step, self.model.n_bodies, [start, self.flags, h_out.used, self.edge_work, gate],
-                    self.model.device, *self.start_wave)
+        wp.launch(begin_step, 1, [start, self.flags, h_out.used, self.edge_work, gate], device=self.model.device)
         if gate.lists:
             wp.capture_if(self.flags.either, on_true=lambda: self._keep_and_list(bodies))
         work = self.edge_work
@@ -367,7 +366,8 @@ class CollisionPipeline:
         main = wp.get_stream(self.model.device) if side is not None else None
         forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
         with self._beside(main, side):
-            launch(screen_vertex_entries, h_out.v_cap, [geom, bodies, self.pairs, self.touching, h_in, h_out, halt])
+            launch(screen_vertex_entries, max(h_out.v_cap, self.model.n_bodies),
+                   [geom, bodies, self.pairs, self.touching, h_in, h_out, start, halt])
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)

@@ -547,9 +547,20 @@ def list_sub_contacts(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touc
         i += workers
 
 
+@wp.struct
+class StepStart:
+    """What a step sets back besides the contact pass's queues: the forces (zeroed by
+    screen_vertex_entries, before every kernel that adds to them) and the step counter
+    (begin_step)."""
+
+    f: wp.array(dtype=wp.vec3d)  # per body: force [N] (world), which the step's force phases add to
+    t: wp.array(dtype=wp.vec3d)  # per body: torque about the COM [N m] (world)
+    step: wp.array(dtype=wp.int32)  # [2]: [0] the index of the step in progress, [1] the steps done
+
+
 @wp.kernel
 def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist_in: History,
-                          hist: History, halt: wp.array(dtype=wp.int32), workers: int):
+                          hist: History, start: StepStart, halt: wp.array(dtype=wp.int32), workers: int):
     """Every step: the listed vertex-family entries (in `hist`, the side this step writes) that may
     touch go to hist.screened, each with its entry of last step's list (hist_in; previous_entry)
     and the feature hint it left there; the rest get a zero spring. An entry is dropped when its
@@ -563,15 +574,21 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
     with it (ncu, H100). The queue places come from add_count: one atomic per warp, not per kept
     entry, and the queue keeps each warp's entries in list order, which the force kernel then
     reads (H100, 1e6 pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2]
-    is zeroed before. Also zeroes the stiffness sums of the pairs kept by the cull, which both
-    force kernels add to, so that they wait for this launch alone (CollisionPipeline.contact).
-    Nothing while halt[0] != 0 (begin_step)."""
+    is zeroed before. Also zeroes what both force kernels add to, so that they wait for this
+    launch alone (CollisionPipeline.contact): the stiffness sums of the pairs kept by the cull, and
+    the bodies' forces and torques (start), which the force phases after the pass add to too.
+    Nothing while halt[0] != 0 (begin_step): the forces stay those of the last step that ran."""
     if halt[0] != 0:
         return
     i = wp.tid()
     while i < touching.n[0]:
         hist.stiff[touching.slot[i]] = F0
         i += workers
+    b = wp.tid()
+    while b < start.f.shape[0]:
+        start.f[b] = wp.vec3d(F0, F0, F0)
+        start.t[b] = wp.vec3d(F0, F0, F0)
+        b += workers
     j = wp.tid()
     while j < wp.min(hist.used[0], hist.v_cap):
         v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
@@ -602,15 +619,6 @@ def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, 
 
 
 @wp.struct
-class StepStart:
-    """What a step's first kernel (begin_step) sets back besides the contact pass's queues."""
-
-    f: wp.array(dtype=wp.vec3d)  # per body: force [N] (world), which the step's force phases add to
-    t: wp.array(dtype=wp.vec3d)  # per body: torque about the COM [N m] (world)
-    step: wp.array(dtype=wp.int32)  # [2]: [0] the index of the step in progress, [1] the steps done
-
-
-@wp.struct
 class StepGate:
     """Whether a step runs (begin_step decides for a step of a captured block; its later kernels
     read `halt`). A gated step stops while a body is past the pair list's skin trigger (the
@@ -636,41 +644,32 @@ def step_stops(gate: StepGate, flags: ListFlags) -> bool:
 
 
 @wp.kernel
-def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork, gate: StepGate,
-               workers: int):
-    """First in a step (`workers` threads over the bodies, launching.launch_loop): whether the step
-    runs (step_stops, each thread alike; thread 0 sets a gated step's halt flag, which the step's
-    later kernels read: a flag no kernel of the step raises, where the skin flag itself, which the
-    integration raises, let a GPU's later blocks of that integration see it raised and skip their
-    bodies); the bodies' force and torque zeroed; thread 0 also advances the step counter
-    (start.step: [0] = this step's index, the steps done before it; [1] = the steps done with it),
-    sets either = list_due or keep_due (the motion check raised list_due as the last step's bodies
-    were integrated, or a direct step's check did, before this launch), and empties this step's
-    edge family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the
-    queue of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen
-    and the count, which fill them with atomics. It replaces three nodes of the step (the force
-    zeroing, the pass start, the step counter); the motion check went into the integration.
+def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32), work: EdgeWork, gate: StepGate):
+    """First in a step, one thread: whether the step runs (step_stops; a gated step's halt flag
+    is set here and read by the step's later kernels: a flag no kernel of the step raises, where
+    the skin flag itself, which the integration raises, let a GPU's later blocks of that
+    integration see it raised and skip their bodies); advances the step counter (start.step:
+    [0] = this step's index, the steps done before it; [1] = the steps done with it), sets
+    either = list_due or keep_due (the motion check raised list_due as the last step's bodies
+    were integrated, or a direct step's check did, before this launch), empties this step's edge
+    family and vertex screen queue (`used` of the side it writes, [1] and [2]) and sets the queue
+    of crossing pairs back to the kept ones (EdgeWork.kept), for the planes pass, the screen and
+    the count, which fill them with atomics. The forces are zeroed by the screen
+    (screen_vertex_entries), so this launch is one thread, not one per body.
     A step that stops does nothing: either = 0, the forces stay those of the last step that ran
     (the loads a user reads), and every later kernel of the step returns at once."""
-    i = wp.tid()
     stop = step_stops(gate, flags)
-    if i == 0 and gate.step >= 0:
+    if gate.step >= 0:
         gate.halt[0] = wp.where(stop, 1, 0)
     if stop:
-        if i == 0:
-            flags.either[0] = 0
+        flags.either[0] = 0
         return
-    if i == 0:
-        start.step[0] = start.step[1]
-        start.step[1] = start.step[1] + 1
-        flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
-        used[1] = 0
-        used[2] = 0
-        work.crossing.n[0] = work.kept[0]
-    while i < start.f.shape[0]:
-        start.f[i] = wp.vec3d(F0, F0, F0)
-        start.t[i] = wp.vec3d(F0, F0, F0)
-        i += workers
+    start.step[0] = start.step[1]
+    start.step[1] = start.step[1] + 1
+    flags.either[0] = wp.where(flags.list_due[0] != 0 or flags.keep_due[0] != 0, 1, 0)
+    used[1] = 0
+    used[2] = 0
+    work.crossing.n[0] = work.kept[0]
 
 
 @wp.kernel
