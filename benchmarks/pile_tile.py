@@ -109,7 +109,9 @@ def contact_stats(sim: Simulator) -> dict:
     if len(used) >= 3:  # vertex entries left by that step's screen
         out["vertex_screened_per_body"] = float(used[2] / sim.model.n_bodies)
     # edge pairs the planes pass tested in that step (the count's crossings)
-    out["crossing_pairs_per_body"] = float(c.edge_work.crossing.n.numpy()[0] / sim.model.n_bodies)
+    if hasattr(c.edge_work, "crossing"):  # (revisions before the kept pairs' own pass)
+        out["crossing_pairs_per_body"] = float(c.edge_work.crossing.n.numpy()[0] / sim.model.n_bodies)
+    out["kept_crossing_pairs_per_body"] = float(c.edge_work.kept.numpy()[0] / sim.model.n_bodies)
     if hasattr(c.edge_work, "live"):  # items the count tests each step (those that may cross, since 2026-12-14)
         out["live_items_per_body"] = float(c.edge_work.live.n.numpy()[0] / sim.model.n_bodies)
         out["items_per_body"] = float(c.edge_work.n.numpy()[0] / sim.model.n_bodies)
