@@ -28,7 +28,8 @@ B's frame before the list is made again (a_edge_motion); keep_vertex_list then c
 family to the other side of the history buffer. Every step runs the count (over no item when the
 pairs are kept), the planes pass (exact tests) and screen_vertex_entries, which passes on the
 listed vertex sub-contacts within the gap of every face plane and not found beyond it by their
-hinted feature (and zeroes the pairs' stiffness sums for both force kernels)."""
+hinted feature (and zeroes the pairs' stiffness sums and the bodies' forces for both force
+kernels)."""
 import warp as wp
 
 from .accumulate import add_count
