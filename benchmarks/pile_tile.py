@@ -109,7 +109,7 @@ def contact_stats(sim: Simulator) -> dict:
     if len(used) >= 3:  # vertex entries left by that step's screen
         out["vertex_screened_per_body"] = float(used[2] / sim.model.n_bodies)
     # edge pairs the planes pass tested in that step (the count's crossings)
-    if hasattr(c.edge_work, "crossing"):  # (revisions before the kept pairs' own pass)
+    if hasattr(c.edge_work, "crossing"):  # (absent in trees without the count's queue: branch next/live-beside)
         out["crossing_pairs_per_body"] = float(c.edge_work.crossing.n.numpy()[0] / sim.model.n_bodies)
     out["kept_crossing_pairs_per_body"] = float(c.edge_work.kept.numpy()[0] / sim.model.n_bodies)
     if hasattr(c.edge_work, "live"):  # items the count tests each step (those that may cross, since 2026-12-14)

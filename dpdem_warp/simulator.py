@@ -132,11 +132,11 @@ class Simulator:
     def _launch_forces_and_motion(self, gate) -> None:
         """The step's force phases and integration; none of them acts while the gate's halt flag
         is up. The contact pass (whose first kernel decides the gate and advances the step
-        counter, and whose vertex screen zeroes the forces) and the integration (which checks the poses it writes against
-        the lists' references) read the flag in their kernels; the extra phases, whose kernels do
-        not, sit in a conditional node on it when it can rise. Where a conditional node held the
-        whole step, its body running cost 9.1 µs against 1.3 for a kernel alone (H100,
-        benchmarks/graph_nodes.py, docs/model-notes.md)."""
+        counter, and whose vertex screen zeroes the forces) and the integration (which checks the
+        poses it writes against the lists' references) read the flag in their kernels; the extra
+        phases, whose kernels do not, sit in a conditional node on it when it can rise. Where a
+        conditional node held the whole step, its body running cost 9.1 µs against 1.3 for a
+        kernel alone (H100, benchmarks/graph_nodes.py, docs/model-notes.md)."""
         self.collision.contact(self.bodies, self.law, gate, self.start)
         halt = gate.halt
         if self.phases and halt is not self.collision.never:

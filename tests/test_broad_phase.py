@@ -271,8 +271,11 @@ def test_the_skin_trigger_does_not_stop_the_step_that_raised_it():
     kernels stop on a flag that only its first kernel sets (StepGate.halt). When they read the
     skin flag itself, the integration's blocks that started after one had raised it skipped their
     bodies in that step. 200,000 cubes apart from each other, all at 5 m/s, pass the trigger in
-    the same step; the integration takes about three waves of blocks on an H100, so later waves
-    would start after the first raised the flag. Captured and direct runs agree to 1e-12 m."""
+    the same step (about three waves of the integration's blocks on an H100, derived from
+    ptxas's 88 registers, not measured), and captured and direct runs must agree to 1e-12 m.
+    Whether it catches that race depends on the GPU's block timing: on an H200 it passed on the
+    code with the race too (f4a8a96, twenty-second session), so there it holds the captured
+    block's equivalence to direct steps at a skin trigger of many bodies, not the fix."""
     b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
     m = b.add_material(Material("soft ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.5))
     cube = shapes.box((0.1, 0.1, 0.1), 0.005)
