@@ -371,7 +371,8 @@ class CollisionPipeline:
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
-        launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
+        if gate.lists:  # a step without it stops while the count has live items (step_stops)
+            launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
         launch(planes_edge_pairs, work.cross_edge.shape[0],
                [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:

@@ -17,8 +17,9 @@ from .launching import launch_loop, spread
 from .timestep import choose_time_step, contact_time_step
 
 
-LISTING_STEPS = 2  # the first steps of a lean block, which hold the listing's conditional node (a rebuild
-# between blocks asks for a list at the first step, which the second keeps); its later steps stop where either is due
+LISTING_STEPS = 2  # the first steps of a lean block, which hold the listing's conditional node and the edge-pair
+# count (a rebuild between blocks asks for a list at the first step, which the second keeps); its later steps stop
+# where either is due or the count has live items
 
 
 class SimulationError(RuntimeError):
@@ -96,7 +97,7 @@ class Simulator:
         self._graph = None
         self._graph_rebuild = {}  # per history parity (the side the rebuild carries): its captured graph or None
         self._rebuild_pending = False
-        self._block_report = wp.zeros(3, dtype=wp.int32, device=self.device)  # rebuild flag, step counter, lists
+        self._block_report = wp.zeros(4, dtype=wp.int32, device=self.device)  # rebuild flag, step counter, lists, live
         self._halt = wp.zeros(1, dtype=wp.int32, device=self.device)  # a captured step's gate (begin_step sets it)
         self._skip = wp.zeros(1, dtype=wp.int32, device=self.device)  # the block's steps a launch passes over
         self._lean_next = True  # start the next block on its lean graph (_run_captured_block)
@@ -123,8 +124,11 @@ class Simulator:
         block's step `skip` on: once one stops, every kernel of it and of the rest of the block
         returns at once, and _run_captured_block rebuilds and launches a block again past the
         steps done. Lean, a step past the first LISTING_STEPS holds no listing's conditional node
-        (5.0 µs on the H100 with its flag down, benchmarks/graph_nodes.py) and stops while a list or
-        keep is due. Ungated, the rebuild waits for the block's end."""
+        (5.0 µs on the H100 with its flag down, benchmarks/graph_nodes.py) and no edge-pair count
+        (over no item in the settled piles, where every pair that may cross is kept; 4.1 µs on the
+        edge family's chain in the 1e4 pile's captured step, H200, twenty-second session) and
+        stops while a list or keep is due or the count has live items. Ungated, the rebuild waits
+        for the block's end."""
         c = self.collision
         gate = c.step_gate(self._halt, self._skip, k, not lean or k < LISTING_STEPS) if gated else c.ungated
         self._launch_forces_and_motion(gate)
@@ -173,9 +177,10 @@ class Simulator:
 
     def _run_captured_block(self) -> None:
         """One block by its graphs: the lean one (LISTING_STEPS) unless the last block made a list
-        past its rebuilds' own, else the full one, whose every step holds the listing's node.
-        Where a launch stops (a body past the skin trigger; in the lean graph, a list or keep
-        due), the host rebuilds if flagged and launches the full graph past the steps done
+        past its rebuilds' own or ended with live items for the count, else the full one, whose
+        every step holds the listing's node and the count. Where a launch stops (a body past the
+        skin trigger; in the lean graph, a list or keep due or live items), the host rebuilds if
+        flagged and launches the full graph past the steps done
         (StepGate.skip): the steps passed over cost their nodes alone (each kernel returns at
         once), where before the rest of the block ran as direct steps."""
         if self._graph is None:
@@ -202,7 +207,7 @@ class Simulator:
                 self._skip.fill_(done)
             wp.capture_launch(self._graph[lean])
             self.graph_launches["lean" if lean else "full"] += 1
-            rebuild, counter, self._lists_reported = (int(v) for v in self._block_report.numpy())
+            rebuild, counter, self._lists_reported, live = (int(v) for v in self._block_report.numpy())
             ran = counter - self.steps_done - done
             if not 0 <= ran <= self.block_steps - done:
                 raise SimulationError(f"the device ran {ran} steps of a {self.block_steps}-step block past its "
@@ -220,8 +225,9 @@ class Simulator:
                                       + ("with no rebuild flagged" if not self._rebuild_pending else
                                          "again right after a rebuild (the skin trigger stays up)"))
             lean = False  # the rest of the block lists within its steps
-        # lean again after a block whose lists were its rebuilds' (the first of a run: unknown, lean)
-        self._lean_next = lists0 is None or self._lists_reported - lists0 <= rebuilds
+        # lean again after a block whose lists were its rebuilds' and which ends with no live item for the
+        # count (the first of a run: unknown, lean)
+        self._lean_next = live == 0 and (lists0 is None or self._lists_reported - lists0 <= rebuilds)
 
     def _capture_block(self, gated: bool, lean: bool):
         """A block of steps as a graph (_launch_captured_step), the block's report last; first
@@ -232,6 +238,7 @@ class Simulator:
             for k in range(self.block_steps):
                 self._launch_captured_step(gated, k, lean)
             wp.launch(report_block, 1, [self.collision.cond, self.step_counter, self.collision.lists_made,
+                                        self.collision.edge_work.live.n,
                                         self._block_report], device=self.device)
         return cap.graph
 

@@ -8,8 +8,9 @@ conditional node on it), so the block stops there, and the host rebuilds and lau
 block's graph again past the steps done (contact_candidates.StepGate). A captured run thus
 rebuilds at the same step as a direct one. Before, the rebuild waited for the block's end, and
 bodies closing fast could pass into each other unseen (tests/test_broad_phase.py). A lean block
-(its steps past the first LISTING_STEPS without the listing's conditional node) also stops where a
-list or keep is due, and the host goes on with the full block's graph."""
+(its steps past the first LISTING_STEPS without the listing's conditional node and the edge-pair
+count) also stops where a list or keep is due or the count has live items, and the host goes on
+with the full block's graph."""
 import warp as wp
 
 wp.set_module_options({"enable_backward": False})
@@ -17,9 +18,12 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.kernel
 def report_block(rebuild: wp.array(dtype=wp.int32), step: wp.array(dtype=wp.int32),
-                 lists_made: wp.array(dtype=wp.int32), report: wp.array(dtype=wp.int32)):
+                 lists_made: wp.array(dtype=wp.int32), live: wp.array(dtype=wp.int32),
+                 report: wp.array(dtype=wp.int32)):
     """Single thread, last in a block: the rebuild flag, the steps done (step[1],
-    contact_candidates.begin_step) and the sub-contact lists made so far, for one read back."""
+    contact_candidates.begin_step), the sub-contact lists made so far and the count's live items
+    (EdgeWork.live.n), for one read back."""
     report[0] = rebuild[0]
     report[1] = step[1]
     report[2] = lists_made[0]
+    report[3] = live[0]

@@ -624,24 +624,26 @@ class StepGate:
     """Whether a step runs (begin_step decides for a step of a captured block; its later kernels
     read `halt`). A gated step stops while a body is past the pair list's skin trigger (the
     rebuild runs between launches), while it lies before `skip` (a block launched again past the
-    steps done), and, without the listing's conditional node (lists = 0: a lean block's later
-    steps), while a list or a keep is due, where the host goes on with the full graph
-    (dpdem_warp.simulator)."""
+    steps done), and, without the listing's conditional node and the count (lists = 0: a lean
+    block's later steps), while a list or a keep is due or the count has live items, where the
+    host goes on with the full graph (dpdem_warp.simulator)."""
 
     halt: wp.array(dtype=wp.int32)  # [1] 1: the step does nothing; set by a gated step's begin_step, else given
     skin_used: wp.array(dtype=wp.int32)  # [1] broad_phase.Motion.skin_used
     skip: wp.array(dtype=wp.int32)  # [1] the block's steps a launch passes over
     step: int  # the step's place in its captured block; -1: not gated (halt given: direct steps)
-    lists: int  # 1: the step holds the listing's conditional node; 0: it stops while a list or keep is due
+    lists: int  # 1: the step holds the listing's node and the count; 0: it stops where it needs either
 
 
 @wp.func
-def step_stops(gate: StepGate, flags: ListFlags) -> bool:
-    """A gated step's decision (StepGate); a step not gated reads its given flag."""
+def step_stops(gate: StepGate, flags: ListFlags, work: EdgeWork) -> bool:
+    """A gated step's decision (StepGate); a step not gated reads its given flag. A step without
+    the listing's node and the count (gate.lists = 0) stops while a list or keep is due or the
+    count has live items (count_edge_pairs)."""
     if gate.step < 0:
         return gate.halt[0] != 0
     return gate.skin_used[0] != 0 or gate.step < gate.skip[0] or (
-        gate.lists == 0 and (flags.list_due[0] != 0 or flags.keep_due[0] != 0))
+        gate.lists == 0 and (flags.list_due[0] != 0 or flags.keep_due[0] != 0 or work.live.n[0] != 0))
 
 
 @wp.kernel
@@ -659,7 +661,7 @@ def begin_step(start: StepStart, flags: ListFlags, used: wp.array(dtype=wp.int32
     (screen_vertex_entries), so this launch is one thread, not one per body.
     A step that stops does nothing: either = 0, the forces stay those of the last step that ran
     (the loads a user reads), and every later kernel of the step returns at once."""
-    stop = step_stops(gate, flags)
+    stop = step_stops(gate, flags, work)
     if gate.step >= 0:
         gate.halt[0] = wp.where(stop, 1, 0)
     if stop:

@@ -98,6 +98,43 @@ def test_vertex_screen_drops_only_entries_that_cannot_touch(device):
     assert touching > 100 and dropped > 100
 
 
+def broken_hex_sheet(device, use_graph: bool):
+    """400 hex cells (r = 2 cm), 30 % of their bonds broken, small random velocities: the broken
+    seams' side-by-side edges may cross, more pairs than the live items and the crossings, so
+    they are not kept (contact_candidates.keep_pairs) and each step's count tests live items."""
+    from bond_scenes import bond_material, build
+    from dpdem_warp.sheet import hex_sheet
+    s = build(hex_sheet(20.0, 20.0 * np.sqrt(3.0) / 2.0, 0.5, 1.0, z_bottom=-0.25), bond_material(), device=device,
+              radius=0.02)
+    rng = np.random.default_rng(1)
+    n = s.bonds.n_bonds
+    gone = rng.random(n) < 0.3
+    for name in ("mask", "intact"):
+        a = getattr(s.phase.arrays, name)
+        v = a.numpy()
+        v[:n][gone] = 0
+        a.assign(v)
+    s.state.v.assign(rng.normal(0.0, 1e-3, (s.model.n_bodies, 3)))
+    return Simulator(s.model, s.state, dt_factor=0.5, phases=[s.phase], use_graph=use_graph, block_steps=10,
+                     reference_speed=1.0)
+
+
+def test_lean_blocks_stop_where_the_count_has_items(device):
+    """A lean block's later steps hold no edge-pair count (simulator.LISTING_STEPS): where the
+    pairs that may cross are not kept, the count has live items, and such a step stops; the block
+    goes on in the full graph, and the blocks after it start there. Four captured blocks of 10
+    steps end where 40 direct steps end: on the CPU bit for bit, on CUDA to 1e-12 m. Without the
+    stop, the lean steps would have no edge entries from the count: the forces differ."""
+    graph, direct = broken_hex_sheet(device, True), broken_hex_sheet(device, False)
+    for sim in (graph, direct):
+        sim.run(40)
+    c = graph.collision
+    assert int(c.edge_work.kept.numpy()[0]) == 0 and int(c.edge_work.live.n.numpy()[0]) > 0
+    assert int(c.hist[c.parity].used.numpy()[1]) > 0  # edge entries from the count
+    assert graph.graph_launches == {"lean": 1, "full": 4}  # the first block stopped at its step 2
+    assert_same_motion(graph, direct, device)
+
+
 def test_checked_hints_stay_in_their_step(device):
     """The screen hands the force kernel the hints it found right for this step's points, marked
     HINT_CHECKED (the force kernel then skips their region tests); the hints stored for the next
