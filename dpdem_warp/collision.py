@@ -324,8 +324,9 @@ class CollisionPipeline:
     def step_gate(self, halt, skip, step: int, lists: bool) -> StepGate:
         """The gate of a step (contact_candidates.StepGate): `step` >= 0 is its place in a captured
         block, whose begin_step sets `halt` ([1] int32) from the skin trigger, `skip` ([1] int32,
-        the steps a launch passes over) and, unless `lists` (the step holds the listing's node),
-        the list and keep flags; -1: a step not gated, whose kernels read `halt` as given."""
+        the steps a launch passes over) and, unless `lists` (the step holds the listing's node and
+        the edge-pair count), the list and keep flags and the count's live items; -1: a step not
+        gated, whose kernels read `halt` as given."""
         g = StepGate()
         g.halt, g.skin_used, g.skip, g.step, g.lists = halt, self.motion.skin_used, skip, int(step), int(lists)
         return g
