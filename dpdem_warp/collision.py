@@ -15,7 +15,7 @@ from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, c
 from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepGate, StepStart, begin_step,
                                          count_edge_pairs, emit_edge_work, finish_edge_listing, keep_vertex_list,
                                          list_may_cross, list_sub_contacts, planes_edge_pairs,
-                                         screen_vertex_entries)
+                                         planes_edge_pairs64, screen_vertex_entries)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -49,6 +49,8 @@ class CollisionPipeline:
                  list_horizon: float = 0.0, concurrent: bool = True):
         self.model = model
         dev = model.device
+        # the per-step planes pass: float32 tests on a GPU (kernels/planes_float32.py), float64 on the CPU
+        self.planes_pass = planes_edge_pairs if wp.get_device(dev).is_cuda else planes_edge_pairs64
         n = model.n_bodies
         self.skin = float(skin)
         radii = model.geometry.radius.numpy()
@@ -374,7 +376,7 @@ class CollisionPipeline:
             launch(vertex_contact_forces, h_out.v_cap, forces)
         if gate.lists:  # a step without it stops while the count has live items (step_stops)
             launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
-        launch(planes_edge_pairs, work.cross_edge.shape[0],
+        launch(self.planes_pass, work.cross_edge.shape[0],
                [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:
             main.wait_event(self.screened)

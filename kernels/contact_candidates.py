@@ -13,7 +13,8 @@ list_may_cross (thread per item: its candidate edges of B that may cross it whil
 kept), emit_edge_work (how each step tests those: kept as crossing pairs, or left to the count;
 keep_pairs; then finish_edge_listing, one thread), count_edge_pairs (thread per live item:
 edge_vs_edge against those; the crossing pairs queued after the kept ones) and
-planes_edge_pairs (thread per crossing pair: edge_vs_edge and planes_allow; a pass takes the next
+planes_edge_pairs (thread per crossing pair: edge_vs_edge and planes_allow, in float32 on a GPU,
+planes_float32; a pass takes the next
 entry of the pool's edge family, is linked into its pair's list there and finds its spring of
 last step along the pair's list of last step). A
 pair's vertex entries are contiguous; its edge entries are a list (contact.History.e_head,
@@ -37,6 +38,7 @@ from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
+from .planes_float32 import edge_pair_may_pass, pair_frame32
 from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross,
                            feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
 
@@ -230,17 +232,24 @@ class EdgeItem:
 
 
 @wp.func
-def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, i: int) -> EdgeItem:
+def posed_edge_item(geom: ShapeGeometry, p: PairPose, slot: int, ea: int) -> EdgeItem:
+    """The item of edge ea of A of the pair in this slot, at pose p (float64)."""
     out = EdgeItem()
-    out.slot = work.slot[i]
-    out.ea = work.edge[i]
-    out.p = pair_pose(bodies, pairs, out.slot)
-    sa = out.p.sa
-    eva = geom.edge_v[geom.edge_start[sa] + out.ea]
+    out.slot = slot
+    out.ea = ea
+    out.p = p
+    sa = p.sa
+    eva = geom.edge_v[geom.edge_start[sa] + ea]
     va0 = geom.vert_start[sa]
-    out.a0 = wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[0]]) + out.p.fr.t_ab
-    out.d = (wp.quat_rotate(out.p.fr.R_ab, geom.vert[va0 + eva[1]]) + out.p.fr.t_ab) - out.a0
+    out.a0 = wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[0]]) + p.fr.t_ab
+    out.d = (wp.quat_rotate(p.fr.R_ab, geom.vert[va0 + eva[1]]) + p.fr.t_ab) - out.a0
     return out
+
+
+@wp.func
+def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, i: int) -> EdgeItem:
+    slot = work.slot[i]
+    return posed_edge_item(geom, pair_pose(bodies, pairs, slot), slot, work.edge[i])
 
 
 @wp.func
@@ -494,40 +503,57 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         k += workers
 
 
-@wp.kernel(cuda_max_registers=80)
-def planes_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
-                      hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
-                      workers: int):
-    """Crossing pairs (the kept pairs that may cross, then the count's): edge_vs_edge and
-    planes_allow at this step's poses; a pair that passes takes the next entry of this
-    step's edge family (hist_out.used[1], zeroed by begin_step), is pushed on its pair's
-    list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
-    see contact.edge_contact_forces) and finds last step's entry of its feature
-    (previous_edge_entry, for the force kernel's spring and hint). Entries past the family's
-    capacity are flagged (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order
-    (items, then B's edge). Nothing while halt[0] != 0 (begin_step)."""
-    if halt[0] != 0:
-        return
-    j = wp.tid()
-    cap = hist_out.slot.shape[0] - hist_out.v_cap
-    while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
-        i = work.crossing.slot[j]
-        eb = work.cross_edge[j]
-        it = edge_item(geom, bodies, pairs, work, i)
-        eh = b_edge_hit(geom, it, eb)  # the kept pairs may not cross now (the count's all do)
-        allowed = eh.valid != 0 and planes_allow(geom, it, eh)
-        q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
-        if allowed:
-            if q < cap:
-                k = geom.vert_count[it.p.sa] + geom.vert_count[it.p.sb] + work.edge[i] * geom.edge_count[it.p.sb] + eb
-                e = hist_out.v_cap + q
-                hist_out.slot[e] = it.slot
-                hist_out.feature[e] = k
-                hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, it.slot, e)
-                hist_out.e_prev[q] = previous_edge_entry(hist_in, it.slot, k)
+def planes_pass_kernel(in_float32: bool):
+    """The planes pass, its tests in float32 (planes_float32.edge_pair_may_pass: it lets through
+    every pair float64 does, and a few more within float32's rounding) or in float64."""
+
+    @wp.kernel(cuda_max_registers=80, name="planes_edge_pairs" if in_float32 else "planes_edge_pairs64")
+    def planes_pass(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
+                    hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
+                    workers: int):
+        """Crossing pairs (the kept pairs that may cross, then the count's): edge_vs_edge and
+        planes_allow at this step's poses; a pair that passes takes the next entry of this
+        step's edge family (hist_out.used[1], zeroed by begin_step), is pushed on its pair's
+        list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
+        see contact.edge_contact_forces) and finds last step's entry of its feature
+        (previous_edge_entry, for the force kernel's spring and hint). Entries past the family's
+        capacity are flagged (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order
+        (items, then B's edge). Nothing while halt[0] != 0 (begin_step)."""
+        if halt[0] != 0:
+            return
+        j = wp.tid()
+        cap = hist_out.slot.shape[0] - hist_out.v_cap
+        while j < wp.min(work.crossing.n[0], work.cross_edge.shape[0]):
+            i = work.crossing.slot[j]
+            eb = work.cross_edge[j]
+            slot = work.slot[i]
+            ea = work.edge[i]
+            p = pair_pose(bodies, pairs, slot)
+            allowed = bool(False)
+            if wp.static(in_float32):
+                allowed = edge_pair_may_pass(geom, p.sa, p.sb, pair_frame32(geom, p), ea, eb)
             else:
-                wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
-        j += workers
+                it = posed_edge_item(geom, p, slot, ea)
+                eh = b_edge_hit(geom, it, eb)  # the kept pairs may not cross now (the count's all do)
+                allowed = eh.valid != 0 and planes_allow(geom, it, eh)
+            q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
+            if allowed:
+                if q < cap:
+                    k = geom.vert_count[p.sa] + geom.vert_count[p.sb] + ea * geom.edge_count[p.sb] + eb
+                    e = hist_out.v_cap + q
+                    hist_out.slot[e] = slot
+                    hist_out.feature[e] = k
+                    hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, e)
+                    hist_out.e_prev[q] = previous_edge_entry(hist_in, slot, k)
+                else:
+                    wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
+            j += workers
+
+    return planes_pass
+
+
+planes_edge_pairs = planes_pass_kernel(True)  # on a GPU (collision.CollisionPipeline.planes_pass)
+planes_edge_pairs64 = planes_pass_kernel(False)  # on the CPU, where float32 was no faster
 
 
 @wp.kernel

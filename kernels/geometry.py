@@ -41,6 +41,11 @@ class ShapeGeometry:
     # count reads an edge of B in one load level (not edge_v, then the two vertices)
     edge_origin: wp.array(dtype=wp.vec3d)
     edge_delta: wp.array(dtype=wp.vec3d)
+    # float32 copies for the per-step planes pass on a GPU (kernels/planes_float32.py): the edges,
+    # and each face plane as (n, d) in one 16-byte load
+    edge_origin32: wp.array(dtype=wp.vec3f)
+    edge_delta32: wp.array(dtype=wp.vec3f)
+    face_plane32: wp.array(dtype=wp.vec4f)
     edge_f: wp.array(dtype=wp.vec2i)  # local indices of the two adjacent faces
     edge_face_bits: wp.array(dtype=wp.uint64)  # per edge: bits of its two faces (faces < 64)
     # per edge, for each of its two faces (edge_f order): its place k in that face's vertex loop,

@@ -12,6 +12,7 @@ from scipy.spatial.transform import Rotation
 
 from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
+from dpdem_warp.generators import pour
 from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
@@ -310,3 +311,14 @@ def assert_same_motion(a, b, device: str) -> None:
             assert np.array_equal(sa, sb), k
         else:
             np.testing.assert_allclose(sa, sb, rtol=0, atol=1e-12, err_msg=k)
+
+
+def falling_pour(device, **options):
+    """300 mixed polyhedra dropped at 1 m/s into a 1.2 m box: impacts, sliding and rolling."""
+    b = ModelBuilder()
+    ice = b.add_material(Material("ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.3))
+    inner = (1.2, 1.2, 1.0)
+    open_box(b, ice, inner)
+    pour(b, mixed_kinds(), ice, 300, inner, spacing=0.16, base_height=0.02, speed=1.0, seed=2)
+    model, state = b.finalize(device)
+    return Simulator(model, state, reference_speed=3.0, use_graph=False, **options)

@@ -10,7 +10,6 @@ import warp as wp
 from scipy.spatial.transform import Rotation
 
 from dpdem_warp.builder import ModelBuilder
-from dpdem_warp.generators import pour
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.kernels.narrow_phase import HINT_CHECKED
@@ -18,18 +17,7 @@ from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
 sys.path.insert(0, os.path.dirname(__file__))
-from dem_scenes import assert_same_motion, mixed_kinds, open_box  # noqa: E402
-
-
-def falling_pour(device, **options):
-    """300 mixed polyhedra dropped at 1 m/s into a 1.2 m box: impacts, sliding and rolling."""
-    b = ModelBuilder()
-    ice = b.add_material(Material("ice", 917.0, 1e7, 0.3, friction=0.3, restitution=0.3))
-    inner = (1.2, 1.2, 1.0)
-    open_box(b, ice, inner)
-    pour(b, mixed_kinds(), ice, 300, inner, spacing=0.16, base_height=0.02, speed=1.0, seed=2)
-    model, state = b.finalize(device)
-    return Simulator(model, state, reference_speed=3.0, use_graph=False, **options)
+from dem_scenes import assert_same_motion, falling_pour  # noqa: E402
 
 
 def after_contact_pass(sim, read, margin=None):
@@ -251,23 +239,6 @@ def test_list_margin_is_checked():
         falling_pour("cpu", list_margin=1e-3, list_margin_max=5e-4)
     with pytest.raises(ValueError, match="list_steps = -1: must be an integer >= 0"):
         falling_pour("cpu", list_steps=-1)
-
-
-@pytest.fixture(scope="module")
-def landed_pour():
-    """The falling pour 0.25 s in (the lower layers landed, the upper ones falling onto them), per
-    device: (checkpoint arrays, scalars) to restore into fresh simulators."""
-    cache = {}
-
-    def get(device):
-        if device not in cache:
-            land = falling_pour(device, list_margin=3e-3)
-            land.run(int(0.25 / land.dt))
-            cache[device] = ({k: a.numpy().copy() for k, a in land.checkpoint_arrays().items()},
-                             land.checkpoint_scalars())
-        return cache[device]
-
-    return get
 
 
 def test_blocks_stopped_at_the_skin_trigger_rebuild_as_direct_steps(device, landed_pour):
