@@ -136,6 +136,7 @@ class CollisionPipeline:
             setattr(self.edge_work, name, wp.zeros(e_cap, dtype=wp.int32, device=dev))
         # the kept pairs that may cross fit it, or are not kept (contact_candidates.keep_pairs)
         self.edge_work.cross_edge = wp.zeros(2 * e_cap, dtype=wp.int32, device=dev)
+        self.edge_work.cross_entry = wp.full(2 * e_cap, -1, dtype=wp.int32, device=dev)
         self.edge_work.may_cross = wp.zeros(e_cap, dtype=wp.uint64, device=dev)
         self.edge_work.kept = wp.zeros(1, dtype=wp.int32, device=dev)
         self.edge_work.live = SlotList()

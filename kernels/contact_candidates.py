@@ -129,6 +129,9 @@ class EdgeWork:
     # cross, then this step's crossings from the count (n set to kept[0] by begin_step)
     crossing: SlotList
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
+    # per crossing pair: the edge-family entry it took last step, -1 if none (a kept pair keeps its
+    # place while the list is kept, so the planes pass finds its spring there first)
+    cross_entry: wp.array(dtype=wp.int32)
     kept: wp.array(dtype=wp.int32)  # [1] pairs that may cross kept as crossing pairs (0: the count tests them)
 
 
@@ -503,6 +506,18 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
         k += workers
 
 
+@wp.func
+def previous_edge_entry_at(hist_in: History, guess: int, slot: int, feature: int) -> int:
+    """previous_edge_entry, looked up first at `guess` (the entry this crossing pair took last
+    step): taken if it is one of last step's entries with this slot and feature (each is listed
+    once per step), so any guess gives the walk's answer."""
+    q = guess - hist_in.v_cap
+    if q >= 0 and q < wp.min(hist_in.used[1], hist_in.slot.shape[0] - hist_in.v_cap):
+        if hist_in.slot[guess] == slot and hist_in.feature[guess] == feature:
+            return guess
+    return previous_edge_entry(hist_in, slot, feature)
+
+
 def planes_pass_kernel(in_float32: bool):
     """The planes pass, its tests in float32 (planes_float32.edge_pair_may_pass: it lets through
     every pair float64 does, and a few more within float32's rounding) or in float64."""
@@ -516,7 +531,8 @@ def planes_pass_kernel(in_float32: bool):
         step's edge family (hist_out.used[1], zeroed by begin_step), is pushed on its pair's
         list there (atomic exchange of e_head; every head of hist_out is empty at the step's start,
         see contact.edge_contact_forces) and finds last step's entry of its feature
-        (previous_edge_entry, for the force kernel's spring and hint). Entries past the family's
+        (previous_edge_entry_at: where the crossing pair's entry of last step was, else along the
+        pair's list; for the force kernel's spring and hint). Entries past the family's
         capacity are flagged (ERR_POOL_OVERFLOW). On the CPU a step's entries come in crossing order
         (items, then B's edge). Nothing while halt[0] != 0 (begin_step)."""
         if halt[0] != 0:
@@ -544,9 +560,13 @@ def planes_pass_kernel(in_float32: bool):
                     hist_out.slot[e] = slot
                     hist_out.feature[e] = k
                     hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, e)
-                    hist_out.e_prev[q] = previous_edge_entry(hist_in, slot, k)
+                    hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)
+                    work.cross_entry[j] = e
                 else:
                     wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
+                    work.cross_entry[j] = -1
+            else:
+                work.cross_entry[j] = -1
             j += workers
 
     return planes_pass
