@@ -511,7 +511,7 @@ def test_sub_contact_list_overflow_raises(run):
     # the edge family alone: a work list that holds every item, a pool of one entry per body
     sim, _, _ = build_simulator(pairs, run["device"], edge_candidates_per_body=1)
     work, cap = sim.collision.edge_work, 64 * sim.model.n_bodies
-    for name in ("slot", "edge", "cross_edge"):
+    for name in ("slot", "edge", "cross_edge", "cross_entry"):  # cross_entry: any guess serves
         setattr(work, name, wp.zeros(cap, dtype=wp.int32, device=run["device"]))
     work.crossing.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
     work.live.slot = wp.zeros(cap, dtype=wp.int32, device=run["device"])
