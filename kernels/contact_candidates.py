@@ -507,6 +507,20 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 
 
 @wp.func
+def last_entry(work: EdgeWork, j: int) -> int:
+    """The entry crossing pair j took last step (-1: none, or past cross_entry: a guess only)."""
+    if j < work.cross_entry.shape[0]:
+        return work.cross_entry[j]
+    return -1
+
+
+@wp.func
+def remember_entry(work: EdgeWork, j: int, e: int):
+    if j < work.cross_entry.shape[0]:
+        work.cross_entry[j] = e
+
+
+@wp.func
 def previous_edge_entry_at(hist_in: History, guess: int, slot: int, feature: int) -> int:
     """previous_edge_entry, looked up first at `guess` (the entry this crossing pair took last
     step): taken if it is one of last step's entries with this slot and feature (each is listed
@@ -560,13 +574,13 @@ def planes_pass_kernel(in_float32: bool):
                     hist_out.slot[e] = slot
                     hist_out.feature[e] = k
                     hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, e)
-                    hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)
-                    work.cross_entry[j] = e
+                    hist_out.e_prev[q] = previous_edge_entry_at(hist_in, last_entry(work, j), slot, k)
+                    remember_entry(work, j, e)
                 else:
                     wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
-                    work.cross_entry[j] = -1
+                    remember_entry(work, j, -1)
             else:
-                work.cross_entry[j] = -1
+                remember_entry(work, j, -1)
             j += workers
 
     return planes_pass
