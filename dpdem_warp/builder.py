@@ -118,6 +118,7 @@ def pack_shapes(shapes: list[ConvexShape], device) -> ShapeGeometry:
     ends = [s.vertices[np.asarray(e, dtype=np.int64).reshape(-1, 2)] for s, e in zip(shapes, ev)]
     g.edge_origin = arr(np.concatenate([e[:, 0] for e in ends]).reshape(-1, 3), wp.vec3d)
     g.edge_delta = arr(np.concatenate([e[:, 1] - e[:, 0] for e in ends]).reshape(-1, 3), wp.vec3d)
+    g.vert32 = arr(g.vert.numpy(), wp.vec3f)
     g.edge_origin32 = arr(g.edge_origin.numpy(), wp.vec3f)
     g.edge_delta32 = arr(g.edge_delta.numpy(), wp.vec3f)
     g.face_plane32 = arr(np.concatenate([np.concatenate(fn), np.concatenate(fd)[:, None]], axis=1), wp.vec4f)

@@ -15,7 +15,8 @@ from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, c
 from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepGate, StepStart, begin_step,
                                          count_edge_pairs, emit_edge_work, finish_edge_listing, keep_vertex_list,
                                          list_may_cross, list_sub_contacts, planes_edge_pairs,
-                                         planes_edge_pairs64, screen_vertex_entries)
+                                         planes_edge_pairs64, screen_vertex_entries,
+                                         screen_vertex_entries64)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
 
@@ -49,8 +50,11 @@ class CollisionPipeline:
                  list_horizon: float = 0.0, concurrent: bool = True):
         self.model = model
         dev = model.device
-        # the per-step planes pass: float32 tests on a GPU (kernels/planes_float32.py), float64 on the CPU
-        self.planes_pass = planes_edge_pairs if wp.get_device(dev).is_cuda else planes_edge_pairs64
+        # the per-step filters, the planes pass and the screen: float32 tests on a GPU
+        # (kernels/planes_float32.py), float64 on the CPU
+        gpu = wp.get_device(dev).is_cuda
+        self.planes_pass = planes_edge_pairs if gpu else planes_edge_pairs64
+        self.screen = screen_vertex_entries if gpu else screen_vertex_entries64
         n = model.n_bodies
         self.skin = float(skin)
         radii = model.geometry.radius.numpy()
@@ -370,7 +374,7 @@ class CollisionPipeline:
         main = wp.get_stream(self.model.device) if side is not None else None
         forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
         with self._beside(main, side):
-            launch(screen_vertex_entries, max(h_out.v_cap, self.model.n_bodies),
+            launch(self.screen, max(h_out.v_cap, self.model.n_bodies),
                    [geom, bodies, self.pairs, self.touching, h_in, h_out, start, halt])
             if side is not None:
                 side.record_event(self.screened)

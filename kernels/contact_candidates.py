@@ -38,7 +38,7 @@ from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
-from .planes_float32 import edge_pair_may_pass, pair_frame32
+from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
 from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross,
                            feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
 
@@ -619,65 +619,82 @@ class StepStart:
     step: wp.array(dtype=wp.int32)  # [2]: [0] the index of the step in progress, [1] the steps done
 
 
-@wp.kernel
-def screen_vertex_entries(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist_in: History,
-                          hist: History, start: StepStart, halt: wp.array(dtype=wp.int32), workers: int):
-    """Every step: the listed vertex-family entries (in `hist`, the side this step writes) that may
-    touch go to hist.screened, each with its entry of last step's list (hist_in; previous_entry)
-    and the feature hint it left there; the rest get a zero spring. An entry is dropped when its
-    vertex lies farther than the gap beyond the other body's bounding reach or one of its face
-    planes (the first exits of contact.vertex_sub_contact), or when its hinted feature is its
-    closest one (narrow_phase.hinted_hit) at the gap or farther: then the hint it stores is the one
-    the force kernel would have (the full evaluation's answer, exactly). So the force kernel runs
-    on the entries that touch and the few whose hint failed: in a settled 1e4 pile the plane
-    tests drop 23 % of the list and the hint 36 % of the rest, the hint failing for 0.04 % (CPU,
-    2026-12-14); a warp of it ran with 16 of 32 lanes active when the not-touching entries went
-    with it (ncu, H100). The queue places come from add_count: one atomic per warp, not per kept
-    entry, and the queue keeps each warp's entries in list order, which the force kernel then
-    reads (H100, 1e6 pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2]
-    is zeroed before. Also zeroes what both force kernels add to, so that they wait for this
-    launch alone (CollisionPipeline.contact): the stiffness sums of the pairs kept by the cull, and
-    the bodies' forces and torques (start), which the force phases after the pass add to too.
-    Nothing while halt[0] != 0 (begin_step): the forces stay those of the last step that ran."""
-    if halt[0] != 0:
-        return
-    i = wp.tid()
-    while i < touching.n[0]:
-        hist.stiff[touching.slot[i]] = F0
-        i += workers
-    b = wp.tid()
-    while b < start.f.shape[0]:
-        start.f[b] = wp.vec3d(F0, F0, F0)
-        start.t[b] = wp.vec3d(F0, F0, F0)
-        b += workers
-    j = wp.tid()
-    while j < wp.min(hist.used[0], hist.v_cap):
-        v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
-        q = vertex_point(geom, v)
-        gap = geom.radius[v.sv] + geom.radius[v.sp]
-        keep = not (wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap))
-        prev = int(-1)
-        hint = NO_HINT
-        if keep:
-            prev = previous_entry(hist_in, hist, j)
-            if prev >= 0:
-                hint = hist_in.hint[prev]
-            h = hinted_hit(geom, v.sp, q, feature_tolerance(geom, v.sp), hint)
-            if h.kind >= 0 and gap - h.sep <= F0:  # the force kernel's no-overlap exit, by the same hit
-                keep = False
-                hist.hint[j] = hint_of(h)
-            # for the force kernel, which evaluates the same point: a hint found right skips its
-            # region tests, one found wrong is not tried again (the full search follows either way)
-            hint = wp.where(h.kind >= 0, hint + HINT_CHECKED, NO_HINT)
-        if not keep:
-            hist.slip[j] = wp.vec3d(F0, F0, F0)
-        k = add_count(hist.used, 2, wp.where(keep, 1, 0))  # every thread: the warp adds once
-        if keep:
-            hist.screened[k] = j
-            hist.screened_prev[k] = prev
-            hist.screened_hint[k] = hint
-        j += workers
+def screen_kernel(in_float32: bool):
+    """The per-step screen of the vertex family, its plane tests in float32 or in float64."""
 
+    @wp.kernel(name="screen_vertex_entries" if in_float32 else "screen_vertex_entries64")
+    def screen(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist_in: History,
+               hist: History, start: StepStart, halt: wp.array(dtype=wp.int32), workers: int):
+        """Every step: the listed vertex-family entries (in `hist`, the side this step writes) that may
+        touch go to hist.screened, each with its entry of last step's list (hist_in; previous_entry)
+        and the feature hint it left there; the rest get a zero spring. An entry is dropped when its
+        vertex lies farther than the gap beyond the other body's bounding reach or one of its face
+        planes (the first exits of contact.vertex_sub_contact; in float32 on a GPU, dropped only where
+        float64 surely drops it: planes_float32.vertex_may_touch32), or when its hinted feature is its
+        closest one (narrow_phase.hinted_hit) at the gap or farther: then the hint it stores is the one
+        the force kernel would have (the full evaluation's answer, exactly). So the force kernel runs
+        on the entries that touch and the few whose hint failed: in a settled 1e4 pile the plane
+        tests drop 23 % of the list and the hint 36 % of the rest, the hint failing for 0.04 % (CPU,
+        2026-12-14); a warp of it ran with 16 of 32 lanes active when the not-touching entries went
+        with it (ncu, H100). The queue places come from add_count: one atomic per warp, not per kept
+        entry, and the queue keeps each warp's entries in list order, which the force kernel then
+        reads (H100, 1e6 pour: screen 0.86 -> 0.52 ms, vertex forces 3.20 -> 2.96 ms). hist.used[2]
+        is zeroed before. Also zeroes what both force kernels add to, so that they wait for this
+        launch alone (CollisionPipeline.contact): the stiffness sums of the pairs kept by the cull, and
+        the bodies' forces and torques (start), which the force phases after the pass add to too.
+        Nothing while halt[0] != 0 (begin_step): the forces stay those of the last step that ran."""
+        if halt[0] != 0:
+            return
+        i = wp.tid()
+        while i < touching.n[0]:
+            hist.stiff[touching.slot[i]] = F0
+            i += workers
+        b = wp.tid()
+        while b < start.f.shape[0]:
+            start.f[b] = wp.vec3d(F0, F0, F0)
+            start.t[b] = wp.vec3d(F0, F0, F0)
+            b += workers
+        j = wp.tid()
+        while j < wp.min(hist.used[0], hist.v_cap):
+            v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])
+            gap = geom.radius[v.sv] + geom.radius[v.sp]
+            q = wp.vec3d()
+            keep = bool(False)
+            if wp.static(in_float32):
+                keep = vertex_may_touch32(geom, v, gap)
+                if keep:
+                    q = vertex_point(geom, v)
+            else:
+                q = vertex_point(geom, v)
+                keep = not (wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap))
+            prev = int(-1)
+            hint = NO_HINT
+            if keep:
+                prev = previous_entry(hist_in, hist, j)
+                if prev >= 0:
+                    hint = hist_in.hint[prev]
+                h = hinted_hit(geom, v.sp, q, feature_tolerance(geom, v.sp), hint)
+                if h.kind >= 0 and gap - h.sep <= F0:  # the force kernel's no-overlap exit, by the same hit
+                    keep = False
+                    hist.hint[j] = hint_of(h)
+                # for the force kernel, which evaluates the same point: a hint found right skips its
+                # region tests, one found wrong is not tried again (the full search follows either way)
+                hint = wp.where(h.kind >= 0, hint + HINT_CHECKED, NO_HINT)
+            if not keep:
+                hist.slip[j] = wp.vec3d(F0, F0, F0)
+            k = add_count(hist.used, 2, wp.where(keep, 1, 0))  # every thread: the warp adds once
+            if keep:
+                hist.screened[k] = j
+                hist.screened_prev[k] = prev
+                hist.screened_hint[k] = hint
+            j += workers
+
+
+    return screen
+
+
+screen_vertex_entries = screen_kernel(True)  # on a GPU (collision.CollisionPipeline.screen)
+screen_vertex_entries64 = screen_kernel(False)  # on the CPU
 
 @wp.struct
 class StepGate:

@@ -41,8 +41,9 @@ class ShapeGeometry:
     # count reads an edge of B in one load level (not edge_v, then the two vertices)
     edge_origin: wp.array(dtype=wp.vec3d)
     edge_delta: wp.array(dtype=wp.vec3d)
-    # float32 copies for the per-step planes pass on a GPU (kernels/planes_float32.py): the edges,
-    # and each face plane as (n, d) in one 16-byte load
+    # float32 copies for the per-step filters on a GPU (kernels/planes_float32.py): the vertices,
+    # the edges, and each face plane as (n, d) in one 16-byte load
+    vert32: wp.array(dtype=wp.vec3f)
     edge_origin32: wp.array(dtype=wp.vec3f)
     edge_delta32: wp.array(dtype=wp.vec3f)
     face_plane32: wp.array(dtype=wp.vec4f)

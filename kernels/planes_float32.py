@@ -1,5 +1,6 @@
-"""The planes pass's exact tests in float32, with bounds on float32's rounding (SPEC §7; used by
-contact_candidates.planes_pass_kernel on a GPU).
+"""The per-step filters' exact tests in float32, with bounds on float32's rounding (SPEC §7; used
+on a GPU by contact_candidates.planes_pass_kernel and, for the vertex family's plane tests,
+screen_kernel: vertex_may_touch32).
 
 The planes pass only filters: every edge pair it lets through is evaluated again in float64 by the
 edge force kernel (contact.edge_sub_contact, which starts with the same tests), so a pair let
@@ -43,11 +44,17 @@ rounding, |o| <= bound, and the dot product's). A pair is refused only when B's 
 more than the gap beyond one of A's planes and A's point surely beyond one of B's (the edges have
 not passed through each other).
 
+The screen's plane tests (vertex_may_touch32): the vertex in P's frame within VEC_U |v| + 3 u (|t_vp| +
+|v|) (|v| <= bound_V, float32 copies of the vertices, ShapeGeometry.vert32), its distance from P's
+centre within that and 2 u of itself, each plane distance as above: an entry is dropped only
+where float64 surely drops it (the vertex surely out of reach or surely more than the gap beyond a
+plane).
+
 tests/test_planes_float32.py measures each bound against float64 and checks that no pair float64
 lets through is refused."""
 import warp as wp
 
-from .contact import PairPose
+from .contact import PairPose, VertexSide
 from .geometry import ShapeGeometry
 
 wp.set_module_options({"enable_backward": False})
@@ -211,3 +218,21 @@ def edge_pair_may_pass(geom: ShapeGeometry, sa: int, sb: int, f: PairFrame32, ea
         len_pa = f.reach_a + asp * t.l1
         return not beyond_a_plane32(geom, sb, pa, e_pa + u5 * (len_pa + f.bound_b))
     return True
+
+
+@wp.func
+def vertex_may_touch32(geom: ShapeGeometry, v: VertexSide, gap: wp.float64) -> bool:
+    """False only where float64 surely finds the vertex of V farther than the gap beyond P's
+    bounding reach (narrow_phase.bounding_reach) or beyond one of P's face planes (module doc)."""
+    R = wp.quatf(v.R_vp)
+    t = wp.vec3f(v.t_vp)
+    q = wp.quat_rotate(R, geom.vert32[geom.vert_start[v.sv] + v.kv]) + t
+    bound_v = wp.float32(geom.bound[v.sv])
+    bound_p = wp.float32(geom.bound[v.sp])
+    len_q = wp.length(q)
+    e_q = VEC_U * bound_v + wp.float32(3.0) * U32 * (wp.length(t) + bound_v)
+    reach = wp.float32(geom.bound[v.sp] - geom.radius[v.sp] + gap)
+    if len_q - e_q - TWO32 * U32 * len_q > reach * (ONE32 + TWO32 * U32):
+        return False
+    g32 = wp.float32(gap)
+    return not beyond_a_plane32(geom, v.sp, q, g32 * (ONE32 + U32) + e_q + wp.float32(5.0) * U32 * (len_q + bound_p))

@@ -1,6 +1,7 @@
-"""The planes pass in float32 (kernels/planes_float32.py): each bound on float32's rounding holds
-against float64 and is not vacuous, no edge pair that float64 lets through is refused, and a run
-with the float32 pass ends in the state of one with the float64 pass."""
+"""The per-step filters in float32 (kernels/planes_float32.py): each bound on float32's rounding
+holds against float64 and is not vacuous, no edge pair (planes pass) or vertex entry (screen) that
+float64 lets through is dropped, and a run with the float32 filters ends in the state of one with
+float64's."""
 import os
 import sys
 
@@ -13,8 +14,10 @@ from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels import planes_float32 as p32
-from dpdem_warp.kernels.contact_candidates import (b_edge_hit, planes_allow, planes_edge_pairs, planes_edge_pairs64,
-                                                   posed_edge_item)
+from dpdem_warp.kernels.contact_candidates import (b_edge_hit, beyond_a_plane, planes_allow, planes_edge_pairs,
+                                                   planes_edge_pairs64, posed_edge_item, screen_vertex_entries,
+                                                   screen_vertex_entries64)
+from dpdem_warp.kernels.narrow_phase import bounding_reach
 from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.materials import Material
 
@@ -220,6 +223,57 @@ def test_no_edge_pair_that_float64_lets_through_is_refused(device, offset):
 
 
 @wp.kernel
+def vertices_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: wp.array(dtype=wp.int32),
+                       xa: wp.array(dtype=wp.vec3d), qa: wp.array(dtype=wp.quatd), xb: wp.array(dtype=wp.vec3d),
+                       qb: wp.array(dtype=wp.quatd), counts: wp.array(dtype=wp.int32),
+                       dropped: wp.array(dtype=wp.int32)):
+    """Vertex sub-contact k of pair i (k < V_A + V_B): counts [0] float64's screen keeps it (bounding
+    reach and plane tests), [1] vertex_may_touch32 does, [2] float64 does and float32 not."""
+    i, k = wp.tid()
+    a = sa[i]
+    b = sb[i]
+    if k >= geom.vert_count[a] + geom.vert_count[b]:
+        return
+    v = ck.vertex_side(geom, ck.pose_of(a, b, xa[i], qa[i], xb[i], qb[i]), k)
+    q = ck.vertex_point(geom, v)
+    gap = geom.radius[v.sv] + geom.radius[v.sp]
+    ok64 = not (wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap))
+    ok32 = p32.vertex_may_touch32(geom, v, gap)
+    if ok64:
+        wp.atomic_add(counts, 0, 1)
+    if ok32:
+        wp.atomic_add(counts, 1, 1)
+    if ok64 and not ok32:
+        wp.atomic_add(counts, 2, 1)
+        dropped[0] = i * 2 * MAX_EDGES + k
+
+
+@pytest.mark.parametrize("offset", [0.0, 1.0e5])
+def test_no_vertex_entry_that_float64_keeps_is_dropped(device, offset):
+    """Every vertex sub-contact (both sides) of 20,000 random pairs of the five shapes, about the
+    origin and 100 km from it: none that float64's screen keeps (bounding reach, face planes) is
+    dropped by vertex_may_touch32, and it keeps at most 1 % more."""
+    geom = pair_test_geometry(device)
+    assert (geom.vert_count.numpy() <= 2 * MAX_EDGES).all()
+    n = 20_000
+    sa, sb, xa, qa, xb, qb = random_pairs(geom.bound.numpy(), n, np.array([offset, 0.3 * offset, -offset]),
+                                          np.random.default_rng(13))
+    counts = wp.zeros(3, dtype=wp.int32, device=device)
+    dropped = wp.full(1, -1, dtype=wp.int32, device=device)
+    wp.launch(vertices_both_ways, (n, 2 * MAX_EDGES),
+              [geom, wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
+               wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
+               wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
+               wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device),
+               counts, dropped], device=device)
+    n64, n32, wrong = (int(c) for c in counts.numpy())
+    at = int(dropped.numpy()[0])
+    assert wrong == 0, f"{wrong} vertex entries dropped that float64 keeps, e.g. (pair, k) = {divmod(at, 2 * MAX_EDGES)}"
+    assert n64 > 20_000
+    assert n64 <= n32 <= 1.01 * n64, (n64, n32)
+
+
+@wp.kernel
 def frame_errors(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: wp.array(dtype=wp.int32),
                  xa: wp.array(dtype=wp.vec3d), qa: wp.array(dtype=wp.quatd), xb: wp.array(dtype=wp.vec3d),
                  qb: wp.array(dtype=wp.quatd), out: wp.array(dtype=wp.float32, ndim=3)):
@@ -271,23 +325,27 @@ def test_frame_errors_stay_within_their_bounds(device):
     assert (worst >= 0.05).all(), f"frame bounds over 20 times the largest error: {worst}"
 
 
-def test_a_run_with_the_float32_pass_ends_where_float64_ends(device, landed_pour):
+def test_a_run_with_the_float32_filters_ends_where_float64_ends(device, landed_pour):
     """200 steps of the landed pour (impacts, sliding, listings and rebuilds among them) with the
-    planes pass in float32 and in float64 end in the same state (CPU: bit for bit; CUDA: to 1e-12,
-    the atomics' order): the pairs only float32 lets through get no force. float32 lets through
-    more edge pairs, by less than 10 %."""
+    planes pass and the screen in float32 and in float64 end in the same state (CPU: bit for bit;
+    CUDA: to 1e-12, the atomics' order): the pairs and entries only float32 lets through get no
+    force. float32 lets through more edge pairs and vertex entries, by less than 10 % and 2 %."""
     arrays, scalars = landed_pour(device)
     runs = []
-    for kernel in (planes_edge_pairs, planes_edge_pairs64):
+    for planes, screen in ((planes_edge_pairs, screen_vertex_entries), (planes_edge_pairs64, screen_vertex_entries64)):
         sim = falling_pour(device, list_margin=3e-3)
         sim.restore(arrays, scalars)
-        sim.collision.planes_pass = kernel
-        entries = 0
+        sim.collision.planes_pass = planes
+        sim.collision.screen = screen
+        edges = screened = 0
         for _ in range(200):
             sim.step()
-            entries += int(sim.collision.hist[sim.collision.parity].used.numpy()[1])
-        runs.append((sim, entries))
-    (s32, n32), (s64, n64) = runs
-    assert n64 > 20_000
-    assert n64 <= n32 <= 1.1 * n64, (n32, n64)
+            used = sim.collision.hist[sim.collision.parity].used.numpy()
+            edges += int(used[1])
+            screened += int(used[2])
+        runs.append((sim, edges, screened))
+    (s32, e32, v32), (s64, e64, v64) = runs
+    assert e64 > 20_000 and v64 > 20_000
+    assert e64 <= e32 <= 1.1 * e64, (e32, e64)
+    assert v64 <= v32 <= 1.02 * v64, (v32, v64)
     assert_same_motion(s32, s64, device)
