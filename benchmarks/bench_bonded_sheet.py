@@ -116,7 +116,8 @@ def bench_one(n: int, args, order: str, precision: str) -> dict:
     s = build(n, args.device, args.mesh, order, args.placement, args.broken, precision=precision)
     model, state, phase = s["model"], s["state"], s["phase"]
     sim = Simulator(model, state, dt_factor=0.5, phases=[phase], use_graph=args.graph, block_steps=args.block,
-                    max_pairs_per_body=args.max_pairs, **({} if args.concurrent else {"concurrent": False}))
+                    max_pairs_per_body=args.max_pairs, **({} if args.concurrent else {"concurrent": False}),
+                    **({} if args.filter_precision is None else {"filter_precision": args.filter_precision}))
     dev = sim.device
     n_el, n_pts = model.n_bodies, phase.n_points
     # warm-up (compile, first graph capture)
@@ -190,6 +191,8 @@ def main(argv=None):
                    "rest needs 4, the contact kernel runs one thread per slot)")
     p.add_argument("--no-graph", dest="graph", action="store_false")
     p.add_argument("--serial", dest="concurrent", action="store_false", help="the contact phase on one stream")
+    p.add_argument("--filter-precision", default=None, choices=["float64", "float32"],
+                   help="the per-step filters' plane tests (Simulator filter_precision; default the Simulator's)")
     p.add_argument("--no-random", dest="random", action="store_false", help="skip the random-order baseline")
     p.add_argument("--random-max", type=float, default=1e7, help="largest size that also runs the random-order baseline")
     p.add_argument("--no-split", dest="split", action="store_false", help="skip the per-phase split")
@@ -205,8 +208,8 @@ def main(argv=None):
                            host=platform.node(), python=sys.version.split()[0]),
                settings=dict(mesh=args.mesh, placement=args.placement, steps=args.steps, block=args.block,
                              max_pairs_per_body=args.max_pairs,
-                             graph=args.graph, concurrent=args.concurrent, pre_broken_fraction=args.broken, cell=1.0,
-                             thickness=0.5,
+                             graph=args.graph, concurrent=args.concurrent, filter_precision=args.filter_precision,
+                             pre_broken_fraction=args.broken, cell=1.0, thickness=0.5,
                              radius=0.02, young=5e9, sigma_t=0.6e6, damping_ratio=0.1),
                results=results)
     for n in args.sizes:

@@ -158,6 +158,8 @@ def main() -> None:
     ap.add_argument("--list-steps", type=int, default=None, help="steps a body's list margin lasts at its speed")
     ap.add_argument("--serial", dest="concurrent", action="store_const", const=False, default=None,
                     help="the contact phase on one stream")
+    ap.add_argument("--filter-precision", default=None, choices=["float64", "float32"],
+                    help="the per-step filters' plane tests (Simulator filter_precision)")
     # (each None: the Simulator's default)
     ap.add_argument("--out", default="bench_pour.json")
     args = ap.parse_args()
@@ -167,7 +169,7 @@ def main() -> None:
                 block=args.block, warmup=args.warmup, repeats=args.repeats, precision="float64",
                 options=dict(rebuild_interval=args.rebuild_interval, list_margin=args.list_margin,
                              list_margin_max=args.list_margin_max, list_steps=args.list_steps,
-                             concurrent=args.concurrent),
+                             concurrent=args.concurrent, filter_precision=args.filter_precision),
                 date=time.strftime("%Y-%m-%d %H:%M:%S"))
     tile = load_tile()
     info["tile"] = dict(path=str(TILE_PATH.relative_to(TILE_PATH.parents[2])), bodies=len(tile["kind"]),

@@ -15,10 +15,13 @@ from .kernels.contact import (N_ERR, Diagnostics, History, PairList, SlotList, c
 from .kernels.contact_candidates import (EdgeListing, EdgeWork, ListFlags, StepGate, StepStart, begin_step,
                                          count_edge_pairs, emit_edge_work, finish_edge_listing, keep_vertex_list,
                                          list_may_cross, list_sub_contacts, planes_edge_pairs,
-                                         planes_edge_pairs64, screen_vertex_entries,
-                                         screen_vertex_entries64)
+                                         planes_edge_pairs32, screen_vertex_entries,
+                                         screen_vertex_entries32)
 from .kernels.pair_cull import cull_pairs
 from .launching import launch_loop, wave
+
+
+FILTER_PRECISIONS = ("float64", "float32")  # CollisionPipeline(filter_precision=...)
 
 
 class CollisionPipeline:
@@ -41,20 +44,24 @@ class CollisionPipeline:
     smallest dilation radius, list_margin_max the larger of list_margin and a quarter of the
     skin, list_horizon 0 (every body list_margin; the Simulator sets it from its step).
     concurrent: on a GPU, run the vertex family's kernels on a second stream beside the edge
-    family's (contact()).
+    family's (contact()). filter_precision: the arithmetic of the per-step filters' plane tests
+    (the planes pass and the vertex screen), "float64" or "float32" (kernels/planes_float32.py:
+    they let through every sub-contact float64 does, and a few more, which the force kernels
+    evaluate in float64 and find not touching; the state is float64's either way).
     """
 
     def __init__(self, model, state, skin: float, rebuild_interval: int = 100, max_pairs_per_body: int = 48,
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32,
                  large_factor: float = 4.0, list_margin: float | None = None, list_margin_max: float | None = None,
-                 list_horizon: float = 0.0, concurrent: bool = True):
+                 list_horizon: float = 0.0, concurrent: bool = True, filter_precision: str = "float64"):
         self.model = model
         dev = model.device
-        # the per-step filters, the planes pass and the screen: float32 tests on a GPU
-        # (kernels/planes_float32.py), float64 on the CPU
-        gpu = wp.get_device(dev).is_cuda
-        self.planes_pass = planes_edge_pairs if gpu else planes_edge_pairs64
-        self.screen = screen_vertex_entries if gpu else screen_vertex_entries64
+        if filter_precision not in FILTER_PRECISIONS:
+            raise ValueError(f"filter_precision = {filter_precision!r}: must be one of {FILTER_PRECISIONS}")
+        self.filter_precision = filter_precision
+        f32 = filter_precision == "float32"
+        self.planes_pass = planes_edge_pairs32 if f32 else planes_edge_pairs
+        self.screen = screen_vertex_entries32 if f32 else screen_vertex_entries
         n = model.n_bodies
         self.skin = float(skin)
         radii = model.geometry.radius.numpy()

@@ -42,7 +42,8 @@ class Simulator:
     the fastest bodies' margins ran out a step before each rebuild, and the list was made twice
     per interval (the settled 1e4 pile: 12 lists in 600 steps against 6; docs/model-notes.md).
     concurrent: on a GPU, the contact phase's vertex and edge families run on two streams
-    (CollisionPipeline.contact).
+    (CollisionPipeline.contact). filter_precision: "float64" (default) or "float32", the per-step
+    filters' plane tests (CollisionPipeline; the state is the same).
     Extra force phases (bonds, water) are objects with ``apply(sim)`` and optional
     ``time_step_limit(sim)``, launched after contacts each step.
     """
@@ -53,7 +54,7 @@ class Simulator:
                  vertex_candidates_per_body: int = 32, edge_candidates_per_body: int = 32, blend: float = 0.1,
                  list_margin: float | None = None, list_margin_max: float | None = None, list_steps: int = 130,
                  phases: list | None = None, use_graph: bool | None = None, block_steps: int = 50,
-                 concurrent: bool = True):
+                 concurrent: bool = True, filter_precision: str = "float64"):
         self.model, self.state = model, state
         self.device = model.device
         self.phases = list(phases or [])
@@ -75,7 +76,8 @@ class Simulator:
         self.collision = CollisionPipeline(model, state, self.skin, rebuild_interval, max_pairs_per_body,
                                            vertex_candidates_per_body, edge_candidates_per_body,
                                            list_margin=list_margin, list_margin_max=list_margin_max,
-                                           list_horizon=list_steps * self.dt, concurrent=concurrent)
+                                           list_horizon=list_steps * self.dt, concurrent=concurrent,
+                                           filter_precision=filter_precision)
         self.law = model.contact_law(self.dt, self.calibration_speed, blend)
         self.bodies = model.body_arrays(state)
         self.gravity = wp.vec3d(*model.gravity)

@@ -13,7 +13,7 @@ list_may_cross (thread per item: its candidate edges of B that may cross it whil
 kept), emit_edge_work (how each step tests those: kept as crossing pairs, or left to the count;
 keep_pairs; then finish_edge_listing, one thread), count_edge_pairs (thread per live item:
 edge_vs_edge against those; the crossing pairs queued after the kept ones) and
-planes_edge_pairs (thread per crossing pair: edge_vs_edge and planes_allow, in float32 on a GPU,
+planes_edge_pairs (thread per crossing pair: edge_vs_edge and planes_allow, optionally in float32,
 planes_float32; a pass takes the next
 entry of the pool's edge family, is linked into its pair's list there and finds its spring of
 last step along the pair's list of last step). A
@@ -536,7 +536,7 @@ def planes_pass_kernel(in_float32: bool):
     """The planes pass, its tests in float32 (planes_float32.edge_pair_may_pass: it lets through
     every pair float64 does, and a few more within float32's rounding) or in float64."""
 
-    @wp.kernel(cuda_max_registers=80, name="planes_edge_pairs" if in_float32 else "planes_edge_pairs64")
+    @wp.kernel(cuda_max_registers=80, name="planes_edge_pairs32" if in_float32 else "planes_edge_pairs")
     def planes_pass(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, hist_in: History,
                     hist_out: History, errors: wp.array(dtype=wp.int32), halt: wp.array(dtype=wp.int32),
                     workers: int):
@@ -586,8 +586,8 @@ def planes_pass_kernel(in_float32: bool):
     return planes_pass
 
 
-planes_edge_pairs = planes_pass_kernel(True)  # on a GPU (collision.CollisionPipeline.planes_pass)
-planes_edge_pairs64 = planes_pass_kernel(False)  # on the CPU, where float32 was no faster
+planes_edge_pairs = planes_pass_kernel(False)
+planes_edge_pairs32 = planes_pass_kernel(True)  # CollisionPipeline(filter_precision="float32")
 
 
 @wp.kernel
@@ -622,7 +622,7 @@ class StepStart:
 def screen_kernel(in_float32: bool):
     """The per-step screen of the vertex family, its plane tests in float32 or in float64."""
 
-    @wp.kernel(name="screen_vertex_entries" if in_float32 else "screen_vertex_entries64")
+    @wp.kernel(name="screen_vertex_entries32" if in_float32 else "screen_vertex_entries")
     def screen(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, touching: SlotList, hist_in: History,
                hist: History, start: StepStart, halt: wp.array(dtype=wp.int32), workers: int):
         """Every step: the listed vertex-family entries (in `hist`, the side this step writes) that may
@@ -693,8 +693,8 @@ def screen_kernel(in_float32: bool):
     return screen
 
 
-screen_vertex_entries = screen_kernel(True)  # on a GPU (collision.CollisionPipeline.screen)
-screen_vertex_entries64 = screen_kernel(False)  # on the CPU
+screen_vertex_entries = screen_kernel(False)
+screen_vertex_entries32 = screen_kernel(True)  # CollisionPipeline(filter_precision="float32")
 
 @wp.struct
 class StepGate:

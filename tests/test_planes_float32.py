@@ -14,9 +14,7 @@ from dpdem_warp import shapes
 from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels import planes_float32 as p32
-from dpdem_warp.kernels.contact_candidates import (b_edge_hit, beyond_a_plane, planes_allow, planes_edge_pairs,
-                                                   planes_edge_pairs64, posed_edge_item, screen_vertex_entries,
-                                                   screen_vertex_entries64)
+from dpdem_warp.kernels.contact_candidates import b_edge_hit, beyond_a_plane, planes_allow, posed_edge_item
 from dpdem_warp.kernels.narrow_phase import bounding_reach
 from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.materials import Material
@@ -327,16 +325,15 @@ def test_frame_errors_stay_within_their_bounds(device):
 
 def test_a_run_with_the_float32_filters_ends_where_float64_ends(device, landed_pour):
     """200 steps of the landed pour (impacts, sliding, listings and rebuilds among them) with the
-    planes pass and the screen in float32 and in float64 end in the same state (CPU: bit for bit;
+    filters' plane tests (planes pass, screen) in float32 and in float64 (Simulator
+    filter_precision) end in the same state (CPU: bit for bit;
     CUDA: to 1e-12, the atomics' order): the pairs and entries only float32 lets through get no
     force. float32 lets through more edge pairs and vertex entries, by less than 10 % and 2 %."""
     arrays, scalars = landed_pour(device)
     runs = []
-    for planes, screen in ((planes_edge_pairs, screen_vertex_entries), (planes_edge_pairs64, screen_vertex_entries64)):
-        sim = falling_pour(device, list_margin=3e-3)
+    for precision in ("float32", "float64"):
+        sim = falling_pour(device, list_margin=3e-3, filter_precision=precision)
         sim.restore(arrays, scalars)
-        sim.collision.planes_pass = planes
-        sim.collision.screen = screen
         edges = screened = 0
         for _ in range(200):
             sim.step()
@@ -349,3 +346,9 @@ def test_a_run_with_the_float32_filters_ends_where_float64_ends(device, landed_p
     assert e64 <= e32 <= 1.1 * e64, (e32, e64)
     assert v64 <= v32 <= 1.02 * v64, (v32, v64)
     assert_same_motion(s32, s64, device)
+
+
+def test_filter_precision_is_checked():
+    """An unknown filter precision is refused when the simulator is made, naming the field and the choices."""
+    with pytest.raises(ValueError, match="filter_precision = 'float16'.*float64.*float32"):
+        falling_pour("cpu", filter_precision="float16")
