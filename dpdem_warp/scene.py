@@ -192,5 +192,6 @@ def build_scene(cfg: SceneConfig, device: str = "cpu"):
                   list_margin_max=con["list_margin_max"], list_steps=con["list_steps"],
                   max_pairs_per_body=con["max_pairs_per_body"],
                   vertex_candidates_per_body=con["vertex_candidates_per_body"],
-                  edge_candidates_per_body=con["edge_candidates_per_body"])
+                  edge_candidates_per_body=con["edge_candidates_per_body"],
+                  filter_precision=con["filter_precision"])
     return model, state, kwargs

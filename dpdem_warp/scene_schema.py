@@ -60,6 +60,10 @@ SCHEMA: dict[str, dict[str, Key]] = {
                                         "pair and candidate edge of its first body) and of its queue of "
                                         "crossing edge pairs",
                                         lambda v: v >= 1),
+        "filter_precision": Key(str, "float64", "", "float64 or float32", "arithmetic of the per-step filters' "
+                                "plane tests (the planes pass, the vertex screen); float32 lets through every "
+                                "sub-contact float64 does and a few more, evaluated in float64: the same state",
+                                lambda v: v in ("float64", "float32")),
     },
     "materials": {
         "name": Key(str, REQUIRED, "", "text", "material name"),

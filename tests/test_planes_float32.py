@@ -4,6 +4,7 @@ float64 lets through is dropped, and a run with the float32 filters ends in the 
 float64's."""
 import os
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,7 @@ from dpdem_warp.kernels.contact_candidates import b_edge_hit, beyond_a_plane, pl
 from dpdem_warp.kernels.narrow_phase import bounding_reach
 from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.materials import Material
+from dpdem_warp.scene import SceneError, build_scene, parse_scene
 
 sys.path.insert(0, os.path.dirname(__file__))
 from dem_scenes import assert_same_motion, falling_pour, mixed_kinds  # noqa: E402
@@ -352,3 +354,16 @@ def test_filter_precision_is_checked():
     """An unknown filter precision is refused when the simulator is made, naming the field and the choices."""
     with pytest.raises(ValueError, match="filter_precision = 'float16'.*float64.*float32"):
         falling_pour("cpu", filter_precision="float16")
+
+
+def test_scene_files_choose_the_filter_precision():
+    """[contact] filter_precision in a scene file reaches the Simulator; a value outside the two is
+    refused naming the key, its line and the choices."""
+    text = (Path(__file__).parents[1] / "scenes" / "pour.toml").read_text()
+    assert "[contact]\n" in text
+    with pytest.raises(SceneError, match=r":16: \[contact\] filter_precision='float16' is out of range: allowed "
+                                         "float64 or float32"):
+        parse_scene(text.replace("[contact]\n", '[contact]\nfilter_precision = "float16"\n'))
+    cfg = parse_scene(text.replace("[contact]\n", '[contact]\nfilter_precision = "float32"\n'))
+    assert build_scene(cfg)[2]["filter_precision"] == "float32"
+    assert build_scene(parse_scene(text))[2]["filter_precision"] == "float64"
