@@ -629,7 +629,7 @@ def screen_kernel(in_float32: bool):
         touch go to hist.screened, each with its entry of last step's list (hist_in; previous_entry)
         and the feature hint it left there; the rest get a zero spring. An entry is dropped when its
         vertex lies farther than the gap beyond the other body's bounding reach or one of its face
-        planes (the first exits of contact.vertex_sub_contact; in float32 on a GPU, dropped only where
+        planes (the first exits of contact.vertex_sub_contact; in float32 if so chosen, dropped only where
         float64 surely drops it: planes_float32.vertex_may_touch32), or when its hinted feature is its
         closest one (narrow_phase.hinted_hit) at the gap or farther: then the hint it stores is the one
         the force kernel would have (the full evaluation's answer, exactly). So the force kernel runs

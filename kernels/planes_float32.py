@@ -1,6 +1,7 @@
-"""The per-step filters' exact tests in float32, with bounds on float32's rounding (SPEC §7; used
-on a GPU by contact_candidates.planes_pass_kernel and, for the vertex family's plane tests,
-screen_kernel: vertex_may_touch32).
+"""The per-step filters' exact tests in float32, with bounds on float32's rounding (SPEC §7; used by
+contact_candidates.planes_pass_kernel and, for the vertex family's plane tests, screen_kernel
+(vertex_may_touch32) with CollisionPipeline(filter_precision="float32"); meant for the GPU, where
+the filters are on the step's critical path).
 
 The planes pass only filters: every edge pair it lets through is evaluated again in float64 by the
 edge force kernel (contact.edge_sub_contact, which starts with the same tests), so a pair let
