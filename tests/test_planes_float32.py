@@ -122,6 +122,29 @@ def test_edge_terms_stay_within_their_bounds(device):
     assert parallel32[exact].all() and exact.sum() > 3000
 
 
+@wp.func
+def tally(counts: wp.array(dtype=wp.int32), ok64: bool, ok32: bool) -> bool:
+    """counts [0] float64 lets it through, [1] float32 does, [2] float64 does and float32 not
+    (returned: the wrong refusal)."""
+    if ok64:
+        wp.atomic_add(counts, 0, 1)
+    if ok32:
+        wp.atomic_add(counts, 1, 1)
+    if ok64 and not ok32:
+        wp.atomic_add(counts, 2, 1)
+        return True
+    return False
+
+
+def pair_arrays(pairs, device):
+    """random_pairs' host arrays as the test kernels' device arrays (sa, sb, xa, qa, xb, qb)."""
+    sa, sb, xa, qa, xb, qb = pairs
+    return [wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
+            wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
+            wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
+            wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device)]
+
+
 @wp.kernel
 def edge_pairs_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: wp.array(dtype=wp.int32),
                          xa: wp.array(dtype=wp.vec3d), qa: wp.array(dtype=wp.quatd), xb: wp.array(dtype=wp.vec3d),
@@ -140,12 +163,7 @@ def edge_pairs_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: 
     eh = b_edge_hit(geom, it, eb)
     ok64 = eh.valid != 0 and planes_allow(geom, it, eh)
     ok32 = p32.edge_pair_may_pass(geom, a, b, p32.pair_frame32(geom, p), ea, eb)
-    if ok64:
-        wp.atomic_add(counts, 0, 1)
-    if ok32:
-        wp.atomic_add(counts, 1, 1)
-    if ok64 and not ok32:
-        wp.atomic_add(counts, 2, 1)
+    if tally(counts, ok64, ok32):
         refused[0] = (i * MAX_EDGES + ea) * MAX_EDGES + eb
 
 
@@ -187,15 +205,10 @@ def pair_test_geometry(device):
 def edge_pair_counts(geom, pairs, device):
     """edge_pairs_both_ways over these pairs (random_pairs' arrays): (float64 lets through, float32
     does, float64 does and float32 not, the last such (pair, ea, eb))."""
-    sa, sb, xa, qa, xb, qb = pairs
     counts = wp.zeros(3, dtype=wp.int32, device=device)
     refused = wp.full(1, -1, dtype=wp.int32, device=device)
-    wp.launch(edge_pairs_both_ways, (len(sa), MAX_EDGES, MAX_EDGES),
-              [geom, wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
-               wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
-               wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
-               wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device),
-               counts, refused], device=device)
+    wp.launch(edge_pairs_both_ways, (len(pairs[0]), MAX_EDGES, MAX_EDGES),
+              [geom, *pair_arrays(pairs, device), counts, refused], device=device)
     at = int(refused.numpy()[0])
     return (*(int(c) for c in counts.numpy()), (at // MAX_EDGES**2, at // MAX_EDGES % MAX_EDGES, at % MAX_EDGES))
 
@@ -239,12 +252,7 @@ def vertices_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: wp
     gap = geom.radius[v.sv] + geom.radius[v.sp]
     ok64 = not (wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap))
     ok32 = p32.vertex_may_touch32(geom, v, gap)
-    if ok64:
-        wp.atomic_add(counts, 0, 1)
-    if ok32:
-        wp.atomic_add(counts, 1, 1)
-    if ok64 and not ok32:
-        wp.atomic_add(counts, 2, 1)
+    if tally(counts, ok64, ok32):
         dropped[0] = i * 2 * MAX_EDGES + k
 
 
@@ -256,16 +264,11 @@ def test_no_vertex_entry_that_float64_keeps_is_dropped(device, offset):
     geom = pair_test_geometry(device)
     assert (geom.vert_count.numpy() <= 2 * MAX_EDGES).all()
     n = 20_000
-    sa, sb, xa, qa, xb, qb = random_pairs(geom.bound.numpy(), n, np.array([offset, 0.3 * offset, -offset]),
-                                          np.random.default_rng(13))
+    pairs = random_pairs(geom.bound.numpy(), n, np.array([offset, 0.3 * offset, -offset]), np.random.default_rng(13))
     counts = wp.zeros(3, dtype=wp.int32, device=device)
     dropped = wp.full(1, -1, dtype=wp.int32, device=device)
     wp.launch(vertices_both_ways, (n, 2 * MAX_EDGES),
-              [geom, wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
-               wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
-               wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
-               wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device),
-               counts, dropped], device=device)
+              [geom, *pair_arrays(pairs, device), counts, dropped], device=device)
     n64, n32, wrong = (int(c) for c in counts.numpy())
     at = int(dropped.numpy()[0])
     assert wrong == 0, f"{wrong} vertex entries dropped that float64 keeps, e.g. (pair, k) = {divmod(at, 2 * MAX_EDGES)}"
@@ -312,13 +315,10 @@ def test_frame_errors_stay_within_their_bounds(device):
     worst = np.zeros(3)
     for offset in (0.0, 1.0e3, 1.0e5):
         n = 1000
-        sa, sb, xa, qa, xb, qb = random_pairs(geom.bound.numpy(), n, np.full(3, offset), rng)
+        pairs = random_pairs(geom.bound.numpy(), n, np.full(3, offset), rng)
         out = wp.zeros((n, MAX_EDGES, 3), dtype=wp.float32, device=device)
         wp.launch(frame_errors, (n, MAX_EDGES),
-                  [geom, wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
-                   wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
-                   wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
-                   wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device), out],
+                  [geom, *pair_arrays(pairs, device), out],
                   device=device)
         worst = np.maximum(worst, out.numpy().reshape(-1, 3).max(axis=0))
     assert (worst <= 1.0).all(), f"frame errors over their bounds (origin, vector, B's point): {worst}"
