@@ -129,8 +129,8 @@ class EdgeWork:
     # cross, then this step's crossings from the count (n set to kept[0] by begin_step)
     crossing: SlotList
     cross_edge: wp.array(dtype=wp.int32)  # per crossing pair: the edge eb of B
-    # per crossing pair: the edge-family entry it took last step, -1 if none (a kept pair keeps its
-    # place while the list is kept, so the planes pass finds its spring there first)
+    # per crossing pair (cross_edge's length): the edge-family entry it took last step, -1 if none (a
+    # kept pair keeps its place while the list is kept, so the planes pass finds its spring there first)
     cross_entry: wp.array(dtype=wp.int32)
     kept: wp.array(dtype=wp.int32)  # [1] pairs that may cross kept as crossing pairs (0: the count tests them)
 
@@ -507,20 +507,6 @@ def count_edge_pairs(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work:
 
 
 @wp.func
-def last_entry(work: EdgeWork, j: int) -> int:
-    """The entry crossing pair j took last step (-1: none, or past cross_entry: a guess only)."""
-    if j < work.cross_entry.shape[0]:
-        return work.cross_entry[j]
-    return -1
-
-
-@wp.func
-def remember_entry(work: EdgeWork, j: int, e: int):
-    if j < work.cross_entry.shape[0]:
-        work.cross_entry[j] = e
-
-
-@wp.func
 def previous_edge_entry_at(hist_in: History, guess: int, slot: int, feature: int) -> int:
     """previous_edge_entry, looked up first at `guess` (the entry this crossing pair took last
     step): taken if it is one of last step's entries with this slot and feature (each is listed
@@ -567,20 +553,18 @@ def planes_pass_kernel(in_float32: bool):
                 eh = b_edge_hit(geom, it, eb)  # the kept pairs may not cross now (the count's all do)
                 allowed = eh.valid != 0 and planes_allow(geom, it, eh)
             q = add_count(hist_out.used, 1, wp.where(allowed, 1, 0))  # every thread: the warp adds once
+            taken = int(-1)
             if allowed:
                 if q < cap:
                     k = geom.vert_count[p.sa] + geom.vert_count[p.sb] + ea * geom.edge_count[p.sb] + eb
-                    e = hist_out.v_cap + q
-                    hist_out.slot[e] = slot
-                    hist_out.feature[e] = k
-                    hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, e)
-                    hist_out.e_prev[q] = previous_edge_entry_at(hist_in, last_entry(work, j), slot, k)
-                    remember_entry(work, j, e)
+                    taken = hist_out.v_cap + q
+                    hist_out.slot[taken] = slot
+                    hist_out.feature[taken] = k
+                    hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, taken)
+                    hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)
                 else:
                     wp.atomic_or(errors, ERR_POOL_OVERFLOW, ERR_EDGE_FAMILY_BIT)
-                    remember_entry(work, j, -1)
-            else:
-                remember_entry(work, j, -1)
+            work.cross_entry[j] = taken
             j += workers
 
     return planes_pass
@@ -689,12 +673,12 @@ def screen_kernel(in_float32: bool):
                 hist.screened_hint[k] = hint
             j += workers
 
-
     return screen
 
 
 screen_vertex_entries = screen_kernel(False)
 screen_vertex_entries32 = screen_kernel(True)  # CollisionPipeline(filter_precision="float32")
+
 
 @wp.struct
 class StepGate:

@@ -41,7 +41,7 @@ class ShapeGeometry:
     # count reads an edge of B in one load level (not edge_v, then the two vertices)
     edge_origin: wp.array(dtype=wp.vec3d)
     edge_delta: wp.array(dtype=wp.vec3d)
-    # float32 copies for the per-step filters on a GPU (kernels/planes_float32.py): the vertices,
+    # float32 copies for the float32 filters (filter_precision; kernels/planes_float32.py): the vertices,
     # the edges, and each face plane as (n, d) in one 16-byte load
     vert32: wp.array(dtype=wp.vec3f)
     edge_origin32: wp.array(dtype=wp.vec3f)
