@@ -10,6 +10,9 @@ instructions and its calls. On sm_90 the float64 division's slow path (zero, den
 out-of-range operands) and the float64 pow's logarithm are such subroutines; in the fifteenth
 session they were 21 % and 4 % of the edge force kernel (docs/model-notes.md).
 
+With the source page's warp-state samples (ncu --section SourceCounters), --lines also gives
+each function's share of the samples: where the kernel's warps spent their time, stalls included.
+
 --lines: the disassembly with line information of the same code (`nvdisasm -gi -c` of the cubin
 that `benchmarks/kernel_resources.py --cubin DIR` writes for the profiled revision; nvdisasm comes
 with the CUDA toolkit, or the nvidia-cuda-nvdisasm wheel). Its instructions must be the profiled
@@ -127,8 +130,13 @@ def enclosing_functions(path: str) -> list[tuple[int, int, str]]:
     return [(n.lineno, n.end_lineno, n.name) for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
 
 
-def function_shares(instructions: list[dict], listing: list[tuple[str, list[tuple[str, int]]]], top: int = 16) -> dict:
-    """Executed instructions per innermost project function (file:def), as shares; a called
+STALL_SAMPLES = "Warp Stall Sampling (All Samples)"  # the source page's column of warp-state samples
+
+
+def function_shares(instructions: list[dict], listing: list[tuple[str, list[tuple[str, int]]]], top: int = 16,
+                    column: str = "Instructions Executed") -> dict:
+    """A column (default: executed instructions; STALL_SAMPLES: where the warps were found, so
+    where the time went) per innermost project function (file:def), as shares; a called
     subroutine's instructions count for the subroutine (they carry no line of their own)."""
     if [opcode(i["Source"]) for i in instructions] != [op for op, _ in listing]:
         raise SystemExit("the disassembly is not the profiled code (opcodes differ): compile the profiled revision "
@@ -145,7 +153,7 @@ def function_shares(instructions: list[dict], listing: list[tuple[str, list[tupl
             spans = defs.setdefault(f, enclosing_functions(f))
             inner = max((s for s in spans if s[0] <= n <= s[1]), key=lambda s: s[0], default=None)
             key = f"{Path(f).name}:{inner[2] if inner else n}"
-        shares[key] += _count(ins.get("Instructions Executed", "0"))
+        shares[key] += _count(ins.get(column, "0"))
     total = sum(shares.values()) or 1.0
     return {k: v / total for k, v in shares.most_common(top)}
 
@@ -163,6 +171,9 @@ def main() -> None:
         for name, ins in profiled.items():
             if name in listing:
                 result[name]["functions"] = function_shares(ins, listing[name])
+                if ins and STALL_SAMPLES in ins[0]:
+                    result[name]["stall_samples"] = int(sum(_count(i.get(STALL_SAMPLES, "0")) for i in ins))
+                    result[name]["functions_by_samples"] = function_shares(ins, listing[name], column=STALL_SAMPLES)
     for name, s in result.items():
         print(f"{name}: {s['executed']:,} warp instructions executed ({s['static']} in the code)")
         print("  most executed: " + ", ".join(f"{op} {n:,}" for op, n in s["top_opcodes"].items()))
@@ -171,6 +182,10 @@ def main() -> None:
                   f"{sub['executed']:,} executed, {100 * sub['share']:.1f} %")
         for fn, share in s.get("functions", {}).items():
             print(f"  {100 * share:5.1f} %  {fn}")
+        if "functions_by_samples" in s:
+            print(f"  by warp-state samples ({s['stall_samples']:,}), where the time went:")
+            for fn, share in s["functions_by_samples"].items():
+                print(f"  {100 * share:5.1f} %  {fn}")
     if args.json:
         args.json.write_text(json.dumps(result, indent=1))
 
