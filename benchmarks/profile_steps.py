@@ -8,6 +8,7 @@ sees each kernel launch on its own. `--lineinfo` compiles the kernels with line 
     python benchmarks/sass_summary.py sass.csv --json sass.json
 
 (--launch-skip 80: past the first 40 steps' launches of the two kernels; 80 steps run in all.)
+benchmarks/ncu_step.sh runs this for the five per-step kernels with the warp-state samples.
 """
 from __future__ import annotations
 
