@@ -14,7 +14,7 @@
 #   python benchmarks/sass_summary.py OUT/sass.csv --lines cub/all.sass --json sass.json
 # (launch-skip: past the first 20 of 30 steps; each step launches each of the five kernels once.)
 set -euo pipefail
-OUT=$1
+OUT=$(realpath -m "$1")  # before the cd below
 BODIES=${2:-1e4}
 NCU=$(command -v ncu || ls /usr/local/cuda*/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 cd "$(dirname "$0")"
