@@ -130,12 +130,16 @@ def enclosing_functions(path: str) -> list[tuple[int, int, str]]:
     return [(n.lineno, n.end_lineno, n.name) for n in ast.walk(tree) if isinstance(n, ast.FunctionDef)]
 
 
-STALL_SAMPLES = "Warp Stall Sampling (All Samples)"  # the source page's column of warp-state samples
+def stall_column(row: dict) -> str | None:
+    """The source page's column of warp-state samples (all of them, issued or not), by its name
+    ("Warp Stall Sampling (All Samples)" in the ncu versions this was written for; not yet checked
+    against a real export, so matched loosely); None if the CSV has none."""
+    return next((k for k in row if "Stall Sampling" in k and "All" in k), None)
 
 
 def function_shares(instructions: list[dict], listing: list[tuple[str, list[tuple[str, int]]]], top: int = 16,
                     column: str = "Instructions Executed") -> dict:
-    """A column (default: executed instructions; STALL_SAMPLES: where the warps were found, so
+    """A column (default: executed instructions; stall_column's: where the warps were found, so
     where the time went) per innermost project function (file:def), as shares; a called
     subroutine's instructions count for the subroutine (they carry no line of their own)."""
     if [opcode(i["Source"]) for i in instructions] != [op for op, _ in listing]:
@@ -171,9 +175,13 @@ def main() -> None:
         for name, ins in profiled.items():
             if name in listing:
                 result[name]["functions"] = function_shares(ins, listing[name])
-                if ins and STALL_SAMPLES in ins[0]:
-                    result[name]["stall_samples"] = int(sum(_count(i.get(STALL_SAMPLES, "0")) for i in ins))
-                    result[name]["functions_by_samples"] = function_shares(ins, listing[name], column=STALL_SAMPLES)
+                column = stall_column(ins[0]) if ins else None
+                if column is None:
+                    print(f"{name}: the CSV has no warp-state sample column (profile with --section SourceCounters); "
+                          f"its columns: {', '.join(ins[0]) if ins else 'none'}")
+                else:
+                    result[name]["stall_samples"] = int(sum(_count(i.get(column, "0")) for i in ins))
+                    result[name]["functions_by_samples"] = function_shares(ins, listing[name], column=column)
     for name, s in result.items():
         print(f"{name}: {s['executed']:,} warp instructions executed ({s['static']} in the code)")
         print("  most executed: " + ", ".join(f"{op} {n:,}" for op, n in s["top_opcodes"].items()))
