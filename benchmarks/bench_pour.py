@@ -14,7 +14,8 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
 - phase split, each phase launched alone in a loop and synchronised: pair-list rebuild, contact
   forces of a step that keeps its sub-contact list, making that list (`phase_list_s`),
   integration (with the motion check; the pass zeroes the forces); on CUDA also both per kernel
-  (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`);
+  (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`, and the rebuild's
+  kernels, copies and fills with the HashGrid's build: `rebuild_kernels_s`);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
   `escaped`, the grains whose COM left the box.
@@ -118,6 +119,8 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     cuda = wp.get_device(device).is_cuda
+    if cuda:  # per kernel, copy and fill of the rebuild, the HashGrid's build included [s per rebuild]
+        res["rebuild_kernels_s"] = kernel_times(lambda: c.rebuild(state, sim.bodies), reps, wp.TIMING_ALL)
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
     if cuda:  # per kernel of the contact phase (steps that keep their list), from CUDA events [s per step]
         res["contact_kernels_s"] = kernel_times(lambda: c.contact(sim.bodies, sim.law), reps)
@@ -190,7 +193,7 @@ def main() -> None:
               f"{1e3 * r.get('phase_list_s', 0.0):>9.3f} {r.get('lists_per_step', 1.0):>10.3f} "
               f"{1e3 * r['phase_integrate_s']:>9.3f} "
               f"{r['touching_pairs_per_body']:>10.2f}")
-        for key in ("contact_kernels_s", "list_kernels_s"):
+        for key in ("contact_kernels_s", "list_kernels_s", "rebuild_kernels_s"):
             for name, t in r.get(key, {}).items():
                 print(f"{'':>9} {key[:-10]} kernel {name}: {1e3 * t:.3f} ms")
 

@@ -5,9 +5,11 @@ import numpy as np
 import warp as wp
 
 
-def kernel_times(fn, reps: int) -> dict:
-    """Median time of each kernel launched by fn() [s per call of fn], over reps calls (CUDA only)."""
-    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+def kernel_times(fn, reps: int, activities: int = wp.TIMING_KERNEL) -> dict:
+    """Median time of each kernel launched by fn() [s per call of fn], over reps calls (CUDA only);
+    activities: Warp's timing filter (wp.TIMING_ALL adds copies, fills and native work such as
+    the HashGrid build)."""
+    wp.timing_begin(cuda_filter=activities)
     for _ in range(reps):
         fn()
     per_call = {}

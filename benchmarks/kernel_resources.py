@@ -2,8 +2,9 @@
 
 Compiles the kernel modules to PTX for one architecture with Warp's ahead-of-time compiler (NVRTC,
 bundled with warp-lang), then assembles each with ``ptxas -v`` (CUDA toolkit, must be on PATH)
-and prints, per kernel: registers per thread, stack frame, spill stores/loads, and the resident
-threads per SM of a one-wave looping launch at that register count (dpdem_warp.launching.wave_shape).
+and prints, per kernel: registers per thread, stack frame, spill stores/loads, the resident
+threads per SM of a one-wave looping launch at that register count (dpdem_warp.launching.wave_shape),
+and, with cuobjdump on PATH, its SASS instructions (the code its warps fetch).
 A high register count and spills mean few resident warps, so a long per-thread narrow phase is
 latency-bound on the GPU; this is the quick check of a kernel change when no GPU is at hand.
 
@@ -37,8 +38,25 @@ def wave_threads_per_sm(registers: int) -> int:
     return block * blocks
 
 
-def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
-    """ptxas -v of one PTX file: one dict per entry function."""
+def sass_sizes(cubin: Path, cuobjdump: str) -> dict[str, int]:
+    """SASS instructions of each function of a cubin (cuobjdump -sass): the code a warp's
+    instruction fetch walks through (a kernel's inlined calls included; a function compiled
+    apart, such as a noinline one, counted as its own)."""
+    res = subprocess.run([cuobjdump, "-sass", str(cubin)], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    sizes, name = {}, None
+    for line in res.stdout.splitlines():
+        m = re.search(r"Function : (\S+)", line)
+        if m:
+            name = m.group(1)
+            sizes[name] = 0
+        elif name is not None and re.search(r"/\*[0-9a-f]{4,}\*/", line):
+            sizes[name] += 1
+    return sizes
+
+
+def ptx_resources(ptx: Path, arch: int, ptxas: str, cuobjdump: str | None = None) -> list[dict]:
+    """ptxas -v of one PTX file: one dict per entry function (with its SASS instructions when
+    cuobjdump is given)."""
     text = ptx.read_bytes().replace(b"\0", b"").decode()
     # NVRTC may emit a newer PTX ISA than the local ptxas knows (Warp 1.19's: 9.4); the kernels use
     # no newer features. 9.0 is CUDA 13.0's; at 8.0 a kernel's parameters were held to 4,352 bytes,
@@ -49,8 +67,9 @@ def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
         src.write_text(text)
         res = subprocess.run([ptxas, "-v", f"-arch=sm_{arch}", str(src), "-o", str(Path(tmp) / "k.cubin")],
                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    if res.returncode != 0:
-        raise RuntimeError(f"ptxas failed on {ptx.name}: {res.stdout.strip()[-500:]}")
+        if res.returncode != 0:
+            raise RuntimeError(f"ptxas failed on {ptx.name}: {res.stdout.strip()[-500:]}")
+        sizes = sass_sizes(Path(tmp) / "k.cubin", cuobjdump) if cuobjdump else {}
     props, kernels, name = {}, [], None
     for line in res.stdout.splitlines():
         m = re.search(r"Compiling entry function '(\w+)'", line)
@@ -73,7 +92,7 @@ def ptx_resources(ptx: Path, arch: int, ptxas: str) -> list[dict]:
         regs = k.get("registers", 0)
         out.append(dict(kernel=re.sub(r"_[0-9a-f]{8}_cuda_kernel_forward$", "", k["entry"]), registers=regs,
                         stack_bytes=k.get("cumulative_stack_bytes", own[0]), spill_stores=own[1], spill_loads=own[2],
-                        resident_threads_per_sm=wave_threads_per_sm(regs)))
+                        resident_threads_per_sm=wave_threads_per_sm(regs), sass_instructions=sizes.get(k["entry"])))
     return out
 
 
@@ -90,6 +109,7 @@ def main() -> None:
     ptxas = shutil.which("ptxas")
     if ptxas is None:
         raise SystemExit("ptxas not found on PATH (it comes with the CUDA toolkit)")
+    cuobjdump = shutil.which("cuobjdump")  # optional: the SASS column (CUDA toolkit, or the nvidia-cuda-cuobjdump wheel)
     wp.config.quiet = True
     wp.init()
     if args.cubin is not None:
@@ -104,14 +124,17 @@ def main() -> None:
         for name in args.modules:
             mod = importlib.import_module(f"dpdem_warp.kernels.{name}")
             for path in wp.compile_aot_module(mod, arch=args.arch, module_dir=Path(tmp) / name, use_ptx=True):
-                for k in ptx_resources(Path(path), args.arch, ptxas):
+                for k in ptx_resources(Path(path), args.arch, ptxas, cuobjdump):
                     rows.append(dict(module=name, **k))
     print(f"\nCUDA kernel resources, sm_{args.arch}, Warp {wp.__version__} (NVRTC PTX, {ptxas}), "
           f"dpdem_warp from {Path(dpdem_warp.__file__).parent}")
-    print(f"{'module':12s} {'kernel':28s} {'regs':>5s} {'stack B':>8s} {'spill st':>9s} {'spill ld':>9s} {'threads/SM':>10s}")
+    print(f"{'module':12s} {'kernel':28s} {'regs':>5s} {'stack B':>8s} {'spill st':>9s} {'spill ld':>9s} {'threads/SM':>10s} "
+          f"{'SASS':>6s}")
     for r in rows:
+        sass = r.get("sass_instructions")
         print(f"{r['module']:12s} {r['kernel']:28s} {r.get('registers', 0):5d} {r.get('stack_bytes', 0):8d} "
-              f"{r.get('spill_stores', 0):9d} {r.get('spill_loads', 0):9d} {r.get('resident_threads_per_sm', 0):10d}")
+              f"{r.get('spill_stores', 0):9d} {r.get('spill_loads', 0):9d} {r.get('resident_threads_per_sm', 0):10d} "
+              f"{'-' if sass is None else sass:>6}")
     if args.json:
         Path(args.json).write_text(json.dumps(dict(arch=args.arch, warp=wp.__version__, ptxas=ptxas, kernels=rows),
                                               indent=1))
