@@ -269,13 +269,11 @@ class CollisionPipeline:
 
     @staticmethod
     @contextlib.contextmanager
-    def _beside(main, side):
-        """Launches in the block go to `side` once it has caught up with `main` (all that main
-        holds so far comes first); without a side stream they stay on the current one."""
+    def _on(side):
+        """Launches in the block go to `side`; without a side stream they stay on the current one."""
         if side is None:
             yield
             return
-        side.wait_stream(main)
         with wp.ScopedStream(side, sync_enter=False):
             yield
 
@@ -380,16 +378,21 @@ class CollisionPipeline:
         side = self.vertex_stream
         main = wp.get_stream(self.model.device) if side is not None else None
         forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
-        with self._beside(main, side):
+        if side is not None:
+            side.wait_stream(main)  # both families start after begin_step and the lists
+        # the edge family (the longer chain) is captured first: in the captured 1e4 step on the H100
+        # the branch captured second started 2.6 µs after the first (docs/model-notes.md, twenty-
+        # eighth session; that capture order sets the launch order is not yet timed)
+        if gate.lists:  # a step without it stops while the count has live items (step_stops)
+            launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
+        launch(self.planes_pass, work.cross_edge.shape[0],
+               [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
+        with self._on(side):
             launch(self.screen, max(h_out.v_cap, self.model.n_bodies),
                    [geom, bodies, self.pairs, self.touching, h_in, h_out, start, halt])
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
-        if gate.lists:  # a step without it stops while the count has live items (step_stops)
-            launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
-        launch(self.planes_pass, work.cross_edge.shape[0],
-               [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:
             main.wait_event(self.screened)
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)
