@@ -15,7 +15,8 @@ relax, then the steps are timed. Reported per size (medians of `--repeats`):
   forces of a step that keeps its sub-contact list, making that list (`phase_list_s`),
   integration (with the motion check; the pass zeroes the forces); on CUDA also both per kernel
   (median over steps, from CUDA events: `contact_kernels_s`, `list_kernels_s`, and the rebuild's
-  kernels, copies and fills with the HashGrid's build: `rebuild_kernels_s`);
+  kernels, copies and fills with the HashGrid's own kernels, `rebuild_kernels_s`: Warp does not
+  time the HashGrid's radix sorts, which are the rest of `phase_rebuild_s` with the launch gaps);
 - the contact state after timing (one extra step with diagnostics): listed pairs, touching pairs
   (≥ 1 sub-contact, each pair once, walls included), per grain, sub-contacts per touching pair, and
   `escaped`, the grains whose COM left the box.
@@ -119,7 +120,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
     reps = sim.block_steps
     res["phase_rebuild_s"] = timed(lambda: [c.rebuild(state, sim.bodies) for _ in range(reps)], repeats, device) / reps
     cuda = wp.get_device(device).is_cuda
-    if cuda:  # per kernel, copy and fill of the rebuild, the HashGrid's build included [s per rebuild]
+    if cuda:  # per kernel, copy and fill of the rebuild, the HashGrid's kernels but not its sorts [s per rebuild]
         res["rebuild_kernels_s"] = kernel_times(lambda: c.rebuild(state, sim.bodies), reps, wp.TIMING_ALL)
     res["phase_contact_s"] = timed(lambda: [c.contact(sim.bodies, sim.law) for _ in range(reps)], repeats, device) / reps
     if cuda:  # per kernel of the contact phase (steps that keep their list), from CUDA events [s per step]

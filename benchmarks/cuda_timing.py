@@ -7,8 +7,8 @@ import warp as wp
 
 def kernel_times(fn, reps: int, activities: int = wp.TIMING_KERNEL) -> dict:
     """Median time of each kernel launched by fn() [s per call of fn], over reps calls (CUDA only);
-    activities: Warp's timing filter (wp.TIMING_ALL adds copies, fills and native work such as
-    the HashGrid build)."""
+    activities: Warp's timing filter (wp.TIMING_ALL adds copies, fills and Warp's built-in kernels,
+    the HashGrid build's among them; not the radix sorts it calls)."""
     wp.timing_begin(cuda_filter=activities)
     for _ in range(reps):
         fn()
