@@ -42,7 +42,7 @@ ABLATIONS = {
             (CONTACT, "add_scalar(hist_out.stiff, slot, hertz_stiffness(law, mp, g))",
              "wp.atomic_add(hist_out.stiff, slot, hertz_stiffness(law, mp, g))")]),
     "ni": ("edge force kernel: the end margin compiled once and called four times (noinline), not inlined "
-           "four times: 464 SASS instructions fewer (the same results)",
+           "four times: 456 SASS instructions fewer, 5,664 to 5,208 (the same CPU state)",
            [(HANDOVER, "@wp.func\ndef end_margin_gradient(", "@wp.func(inline=False)\ndef end_margin_gradient(")]),
 }
 
