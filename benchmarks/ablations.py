@@ -20,9 +20,37 @@ from revisions import STAGE
 CANDIDATES = "dpdem_warp/kernels/contact_candidates.py"
 CONTACT = "dpdem_warp/kernels/contact.py"
 HANDOVER = "dpdem_warp/kernels/handover.py"
+COLLISION = "dpdem_warp/collision.py"
 _PREVIOUS = "hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)"
 _ALLOWED = "allowed = eh.valid != 0 and planes_allow(geom, it, eh)"
 _PUSH = "hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, taken)"
+
+def _lag(edge_waits_for_screen: bool, vertex_lags: bool) -> list:
+    """The edits of the lag ablations in CollisionPipeline (collision.py): force kernels launched with
+    last step's side (h_in) as the side they evaluate, on streams of their own."""
+    streams = "        self.edge_stream = wp.Stream(dev) if self.vertex_stream is not None else None  # ablation lag\n"
+    forks, joins = "            self.edge_stream.wait_stream(main)\n", "            main.wait_stream(self.edge_stream)\n"
+    if vertex_lags:
+        streams += "        self.vf_stream = wp.Stream(dev) if self.vertex_stream is not None else None\n"
+        forks += "            self.vf_stream.wait_stream(main)\n"
+        joins += "            main.wait_stream(self.vf_stream)\n"
+    lagged = "[geom, bodies, law, self.pairs, h_in, h_in, halt]"
+    vertex = ("            launch(vertex_contact_forces, h_out.v_cap, forces)\n" if not vertex_lags else
+              "        with self._on(self.vf_stream):  # ablation lag3\n"
+              f"            launch(vertex_contact_forces, h_out.v_cap, {lagged})\n")
+    wait = "            if side is not None:\n                self.edge_stream.wait_event(self.screened)\n"
+    edge = ("        with self._on(self.edge_stream):  # ablation lag\n" + (wait if edge_waits_for_screen else "")
+            + f"            launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, {lagged})\n")
+    return [(COLLISION, "        self.screened = wp.Event(dev) if self.vertex_stream is not None else None\n",
+             "        self.screened = wp.Event(dev) if self.vertex_stream is not None else None\n" + streams),
+            (COLLISION, "            side.wait_stream(main)  # both",
+             forks + "            side.wait_stream(main)  # both"),
+            (COLLISION, "            launch(vertex_contact_forces, h_out.v_cap, forces)\n        if side is not None:\n"
+                        "            main.wait_event(self.screened)\n"
+                        "        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)\n"
+                        "        if side is not None:\n            main.wait_stream(side)\n",
+             vertex + edge + "        if side is not None:\n            main.wait_stream(side)\n" + joins)]
+
 
 ABLATIONS = {
     "pn": ("planes pass: no lookup of last step's entry (no edge springs carried)",
@@ -32,6 +60,18 @@ ABLATIONS = {
     "pm": ("planes pass: no plane tests, no lookup, no push on the pair's list",
            [(CANDIDATES, _PREVIOUS, "hist_out.e_prev[q] = -1"), (CANDIDATES, _ALLOWED, "allowed = eh.valid != 0"),
             (CANDIDATES, _PUSH, "hist_out.e_next[q] = -1")]),
+    "pz": ("planes pass: each crossing pair's item read, then refused (no pose, no tests, no queue): the "
+           "pass's floor; the edge forces get no entries",
+           [(CANDIDATES, "            ea = work.edge[i]\n            p = pair_pose(bodies, pairs, slot)\n",
+             "            ea = work.edge[i]\n            if slot >= 0:\n                work.cross_entry[j] = -1\n"
+             "                j += workers\n                continue\n            p = pair_pose(bodies, pairs, slot)\n")]),
+    "lag": ("edge forces beside the planes pass, on a stream of their own after the screen: they evaluate last "
+            "step's edge family (the side the step reads) while the planes pass lists this step's; the chain a "
+            "filter run one step ahead would leave (springs, stiffness sums and hints are not kept right)",
+            _lag(edge_waits_for_screen=True, vertex_lags=False)),
+    "lag2": ("lag, and the edge forces do not wait for the screen either", _lag(False, False)),
+    "lag3": ("lag2, and the vertex forces evaluate last step's screened entries beside the screen, on a stream "
+             "of their own: the four per-step contact kernels side by side", _lag(False, True)),
     "fa": ("force kernels: one atomic per thread and component, no warp sums (accumulate.add_wrench)",
            [(CONTACT, "add_wrench(bodies.f, bodies.t, p.b, f - phi * g.dw_xb, wp.cross(rb, f) - phi * g.dw_tb)",
              "wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)\n"
