@@ -1,5 +1,5 @@
 """Timing ablations: copies of a staged package tree with one piece of a per-step kernel taken out
-or changed, to time on the GPU what that piece costs (benchmarks/revisions.py, step_timeline.py).
+or changed, or the step's kernels launched side by side, to time on the GPU what that costs (benchmarks/revisions.py, step_timeline.py).
 They are not models: most of them change the physics, and none is for use.
 
     python benchmarks/revisions.py stage worktree                # the base, in .gpu/pk/worktree
@@ -24,6 +24,7 @@ COLLISION = "dpdem_warp/collision.py"
 _PREVIOUS = "hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)"
 _ALLOWED = "allowed = eh.valid != 0 and planes_allow(geom, it, eh)"
 _PUSH = "hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, taken)"
+
 
 def _lag(edge_waits_for_screen: bool, vertex_lags: bool) -> list:
     """The edits of the lag ablations in CollisionPipeline (collision.py): force kernels launched with
@@ -61,7 +62,7 @@ ABLATIONS = {
            [(CANDIDATES, _PREVIOUS, "hist_out.e_prev[q] = -1"), (CANDIDATES, _ALLOWED, "allowed = eh.valid != 0"),
             (CANDIDATES, _PUSH, "hist_out.e_next[q] = -1")]),
     "pz": ("planes pass: each crossing pair's item read, then refused (no pose, no tests, no queue): the "
-           "pass's floor; the edge forces get no entries",
+           "pass's floor (refused on a test of the slot, so its load stays); the edge forces get no entries",
            [(CANDIDATES, "            ea = work.edge[i]\n            p = pair_pose(bodies, pairs, slot)\n",
              "            ea = work.edge[i]\n            if slot >= 0:\n                work.cross_entry[j] = -1\n"
              "                j += workers\n                continue\n            p = pair_pose(bodies, pairs, slot)\n")]),
