@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import argparse
 import shutil
-from pathlib import Path
 
 from revisions import STAGE
 

@@ -82,7 +82,7 @@ def brute_force_pairs(sim, large: int) -> set:
     """Every pair with at least one dynamic body whose bounding spheres come within the skin; for
     the large body, every body whose bounding sphere comes within the skin of its dilated
     oriented box (the box around P in its body frame, grown by its radius)."""
-    model, c = sim.model, sim.collision
+    model = sim.model
     x, q = sim.state.x.numpy(), sim.state.q.numpy()
     bound, dyn, skin = model.bounds, model.body_kind == 0, sim.skin
     n = model.n_bodies

@@ -9,11 +9,9 @@ import pytest
 import warp as wp
 from scipy.spatial.transform import Rotation
 
-from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels.geometry import ShapeGeometry
 from dpdem_warp.kernels.narrow_phase import HINT_CHECKED
-from dpdem_warp.materials import Material
 from dpdem_warp.simulator import Simulator
 
 sys.path.insert(0, os.path.dirname(__file__))
