@@ -23,7 +23,6 @@ COLLISION = "dpdem_warp/collision.py"
 _PREVIOUS = "hist_out.e_prev[q] = previous_edge_entry_at(hist_in, work.cross_entry[j], slot, k)"
 _ALLOWED = "allowed = eh.valid != 0 and planes_allow(geom, it, eh)"
 _PUSH = "hist_out.e_next[q] = wp.atomic_exch(hist_out.e_head, slot, taken)"
-_DT, _MARGIN = 1.19e-5, 1.0e-7  # the ahead ablation's step [s] (the 1e4 pile's) and margin a body [m]
 
 
 def _lag(edge_waits_for_screen: bool, vertex_lags: bool) -> list:
@@ -46,11 +45,12 @@ def _lag(edge_waits_for_screen: bool, vertex_lags: bool) -> list:
              "        self.screened = wp.Event(dev) if self.vertex_stream is not None else None\n" + streams),
             (COLLISION, "            side.wait_stream(main)  # both",
              forks + "            side.wait_stream(main)  # both"),
-            (COLLISION, "            launch(vertex_contact_forces, h_out.v_cap, forces)\n        if side is not None:\n"
-                        "            main.wait_event(self.screened)\n"
+            (COLLISION, "            launch(vertex_contact_forces, h_out.v_cap, forces)\n        if gate.lists:",
+             vertex + "        if gate.lists:"),
+            (COLLISION, "        if side is not None:\n            main.wait_event(self.screened)\n"
                         "        launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)\n"
                         "        if side is not None:\n            main.wait_stream(side)\n",
-             vertex + edge + "        if side is not None:\n            main.wait_stream(side)\n" + joins)]
+             edge + "        if side is not None:\n            main.wait_stream(side)\n" + joins)]
 
 
 ABLATIONS = {
@@ -73,23 +73,6 @@ ABLATIONS = {
     "lag2": ("lag, and the edge forces do not wait for the screen either", _lag(False, False)),
     "lag3": ("lag2, and the vertex forces evaluate last step's screened entries beside the screen, on a stream "
              "of their own: the four per-step contact kernels side by side", _lag(False, True)),
-    "ahead": ("lag3, and both filters test the poses predicted one step on (filters_ahead.predicted_pair_pose, "
-              "dt 1.19e-5 s) with their widened tests (edge_pair_may_pass_within, vertex_may_touch; margin 1e-7 m a "
-              "body): what the filters run one step ahead would cost, beside the force kernels",
-              _lag(False, True) + [
-                  (CANDIDATES, "            p = pair_pose(bodies, pairs, slot)\n            allowed = bool(False)\n",
-                   f"            p = predicted_pair_pose(bodies, pairs, slot, wp.float64({_DT}))\n"
-                   "            allowed = bool(False)\n"),
-                  (CANDIDATES, _ALLOWED, "allowed = edge_pair_may_pass_within(geom, p, it.a0, it.d, eb, pair_motion(geom, "
-                   f"p.sa, p.sb, wp.length(p.fr.t_ab), wp.float64({_MARGIN}), wp.float64({_MARGIN})))"),
-                  (CANDIDATES, "            v = vertex_side(geom, entry_pose(bodies, pairs, hist, j), hist.feature[j])\n",
-                   f"            v = vertex_side(geom, predicted_pair_pose(bodies, pairs, hist.slot[j], wp.float64({_DT})), "
-                   "hist.feature[j])\n"),
-                  (CANDIDATES, "keep = not (wp.length(q) > bounding_reach(geom, v.sp, gap) or beyond_a_plane(geom, v.sp, q, gap))",
-                   f"keep = vertex_may_touch(geom, v.sp, q, gap, wp.float64({3 * _MARGIN}))"),
-                  (CANDIDATES, "from .planes_float32 import",
-                   "from .filters_ahead import edge_pair_may_pass_within, pair_motion, predicted_pair_pose, vertex_may_touch\n"
-                   "from .planes_float32 import")]),
     "fa": ("force kernels: one atomic per thread and component, no warp sums (accumulate.add_wrench)",
            [(CONTACT, "add_wrench(bodies.f, bodies.t, p.b, f - phi * g.dw_xb, wp.cross(rb, f) - phi * g.dw_tb)",
              "wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)\n"

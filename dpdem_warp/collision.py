@@ -380,19 +380,18 @@ class CollisionPipeline:
         forces = [geom, bodies, law, self.pairs, h_in, h_out, halt]
         if side is not None:
             side.wait_stream(main)  # both families start after begin_step and the lists
-        # the edge family (the longer chain) is captured first: in the captured 1e4 step on the H100
-        # the branch captured second started 2.6 µs after the first (docs/model-notes.md, twenty-
-        # eighth session; that capture order sets the launch order is not yet timed)
-        if gate.lists:  # a step without it stops while the count has live items (step_stops)
-            launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
-        launch(self.planes_pass, work.cross_edge.shape[0],
-               [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
+        # the vertex family is captured first: with the edge family first the captured 1e4 step took
+        # 83.8 µs against 71.7 on the H100 (docs/model-notes.md, thirtieth session)
         with self._on(side):
             launch(self.screen, max(h_out.v_cap, self.model.n_bodies),
                    [geom, bodies, self.pairs, self.touching, h_in, h_out, start, halt])
             if side is not None:
                 side.record_event(self.screened)
             launch(vertex_contact_forces, h_out.v_cap, forces)
+        if gate.lists:  # a step without it stops while the count has live items (step_stops)
+            launch(count_edge_pairs, work.live.slot.shape[0], [geom, bodies, self.pairs, work, self.errors, halt])
+        launch(self.planes_pass, work.cross_edge.shape[0],
+               [geom, bodies, self.pairs, work, h_in, h_out, self.errors, halt])
         if side is not None:
             main.wait_event(self.screened)
         launch(edge_contact_forces, h_out.slot.shape[0] - h_out.v_cap, forces)

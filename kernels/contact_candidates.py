@@ -39,7 +39,7 @@ from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
-from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge, edges_may_cross,
+from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross,
                            feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
 
 wp.set_module_options({"enable_backward": False})
@@ -253,6 +253,16 @@ def posed_edge_item(geom: ShapeGeometry, p: PairPose, slot: int, ea: int) -> Edg
 def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWork, i: int) -> EdgeItem:
     slot = work.slot[i]
     return posed_edge_item(geom, pair_pose(bodies, pairs, slot), slot, work.edge[i])
+
+
+@wp.func
+def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
+    """p (shape's frame) lies more than margin outside some face plane of the shape."""
+    f0 = geom.face_start[shape]
+    for f in range(geom.face_count[shape]):
+        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
+            return True
+    return False
 
 
 @wp.func

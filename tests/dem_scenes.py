@@ -258,17 +258,15 @@ class BlockOnPlane:
 # --------------------------------------------------------------------------- free rotation
 
 
-def free_body(device, size, w_body, dt, orientation_euler=(0.3, -0.5, 1.1), gravity=(0.0, 0.0, 0.0),
-              velocity=(0.0, 0.0, 0.0)):
-    """A lone box (no contacts; no gravity unless given [m/s²]) with body-frame angular velocity
-    w_body [rad/s] and COM velocity `velocity` [m/s]."""
-    b = ModelBuilder(gravity=gravity)
+def free_body(device, size, w_body, dt, orientation_euler=(0.3, -0.5, 1.1)):
+    """A lone box (no gravity, no contacts) with body-frame angular velocity w_body [rad/s]."""
+    b = ModelBuilder(gravity=(0.0, 0.0, 0.0))
     # soft material: the simulator bounds dt by the contact stiffness even for a lone body
     m = b.add_material(Material("soft", density=RHO, young=1.0e6, poisson=POISSON))
     shape = shapes.box(size, RADIUS)
     rot_in = Rotation.from_euler("xyz", orientation_euler)
     body_to_world = rot_in * Rotation.from_matrix(shape.rotation)
-    b.add_body(shape, m, orientation=rot_in.as_quat(), velocity=velocity, angular_velocity=body_to_world.apply(w_body))
+    b.add_body(shape, m, orientation=rot_in.as_quat(), angular_velocity=body_to_world.apply(w_body))
     model, state = b.finalize(device)
     return model, state, Simulator(model, state, dt=dt, reference_speed=1.0)
 
