@@ -53,6 +53,14 @@ def _lag(edge_waits_for_screen: bool, vertex_lags: bool) -> list:
              edge + "        if side is not None:\n            main.wait_stream(side)\n" + joins)]
 
 
+def _register_caps(vertex, edge) -> list:
+    """The force kernels (contact.entry_force_kernel) compiled with these register caps (None: none),
+    so that more of their threads are resident beside the step's other kernels."""
+    return [(CONTACT, '    @wp.kernel(name="vertex_contact_forces" if vertex else "edge_contact_forces")',
+             f'    @wp.kernel(cuda_max_registers={vertex} if vertex else {edge}, '
+             'name="vertex_contact_forces" if vertex else "edge_contact_forces")')]
+
+
 ABLATIONS = {
     "pn": ("planes pass: no lookup of last step's entry (no edge springs carried)",
            [(CANDIDATES, _PREVIOUS, "hist_out.e_prev[q] = -1")]),
@@ -73,6 +81,10 @@ ABLATIONS = {
     "lag2": ("lag, and the edge forces do not wait for the screen either", _lag(False, False)),
     "lag3": ("lag2, and the vertex forces evaluate last step's screened entries beside the screen, on a stream "
              "of their own: the four per-step contact kernels side by side", _lag(False, True)),
+    "vr128": ("vertex force kernel capped at 128 registers (164 uncapped; 140 B of spill stores)", _register_caps(128, None)),
+    "er168": ("edge force kernel capped at 168 registers (238 uncapped; 504 B of spill stores)", _register_caps(None, 168)),
+    "er128": ("edge force kernel capped at 128 registers (1,000 B of spill stores)", _register_caps(None, 128)),
+    "fr128": ("both force kernels capped at 128 registers", _register_caps(128, 128)),
     "fa": ("force kernels: one atomic per thread and component, no warp sums (accumulate.add_wrench)",
            [(CONTACT, "add_wrench(bodies.f, bodies.t, p.b, f - phi * g.dw_xb, wp.cross(rb, f) - phi * g.dw_tb)",
              "wp.atomic_add(bodies.f, p.b, f - phi * g.dw_xb)\n"
