@@ -39,7 +39,8 @@ from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
-from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, bounding_reach, edge_vs_edge, edges_may_cross,
+from .planes_widened import edge_pair_may_pass_within, pair_motion
+from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge, edges_may_cross,
                            feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
 
 wp.set_module_options({"enable_backward": False})
@@ -256,16 +257,6 @@ def edge_item(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: EdgeWo
 
 
 @wp.func
-def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
-    """p (shape's frame) lies more than margin outside some face plane of the shape."""
-    f0 = geom.face_start[shape]
-    for f in range(geom.face_count[shape]):
-        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
-            return True
-    return False
-
-
-@wp.func
 def b_edge_hit(geom: ShapeGeometry, it: EdgeItem, eb: int) -> EdgeHit:
     """edge_vs_edge of the item's edge of A and edge eb of B (B's frame)."""
     e = geom.edge_start[it.p.sb] + eb
@@ -310,14 +301,21 @@ def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
 
 
 @wp.func
-def may_cross_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
-    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge while the
-    list is kept (edges_may_cross with A's edge moved as m allows), walking only the set bits."""
+def may_cross_bits(geom: ShapeGeometry, motion: Motion, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
+    """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge and pass the
+    plane tests while the list is kept, walking only the set bits: edges_may_cross with A's edge
+    moved as m allows, and planes_widened.edge_pair_may_pass_within with A moved as each body's
+    half list margin allows (pair_motion). The second drops the pairs the planes pass would refuse
+    at every step of the list: in the settled 1e4 pile, 25 % of those the first keeps (CPU,
+    docs/model-notes.md, thirtieth session)."""
     out = wp.uint64(0)
+    pm = pair_motion(geom, it.p.sa, it.p.sb, wp.length(it.p.fr.t_ab), HALF * motion.margin[it.p.a],
+                     HALF * motion.margin[it.p.b])
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
         e = geom.edge_start[it.p.sb] + c.index
-        if edges_may_cross(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn):
+        if edges_may_cross(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn) and \
+                edge_pair_may_pass_within(geom, it.p, it.a0, it.d, c.index, pm):
             out = out | c.mask
         c = bit_walk_next(c)
     return out
@@ -372,7 +370,7 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         m = a_edge_motion(motion, it)
-        bits = may_cross_bits(geom, it, listing.near_b[it.slot], m)
+        bits = may_cross_bits(geom, motion, it, listing.near_b[it.slot], m)
         work.may_cross[i] = bits
         far = int(0)
         for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):

@@ -245,6 +245,9 @@ def vertex_vs_polyhedron_hinted(g: ShapeGeometry, shape: int, p: wp.vec3d, tol: 
     return vertex_vs_polyhedron(g, shape, p, tol, cutoff)
 
 
+PARALLEL_SIN2 = 1.0e-10  # sin² of the angle below which edge_vs_edge takes two edges as parallel
+
+
 @wp.struct
 class EdgeHit:
     """Closest points of two segments when interior to both (same frame as the inputs)."""
@@ -268,7 +271,7 @@ def edge_vs_edge(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d) -> Edge
     cc = wp.dot(d1, r)
     ff = wp.dot(d2, r)
     den = aa * ee - bb * bb
-    if den <= wp.float64(1.0e-10) * aa * ee:
+    if den <= wp.float64(PARALLEL_SIN2) * aa * ee:
         return hit
     # s = s_num / den and t = t_num / den, tested against (eps, 1 - eps) before dividing (den > 0):
     # most candidate pairs fail here
@@ -284,12 +287,27 @@ def edge_vs_edge(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d) -> Edge
     return hit
 
 
+@wp.struct
+class CrossingBounds:
+    """edge_vs_edge's terms about the segments' midpoints and how far a bounded motion of A's edge
+    can move them (crossing_bounds): the pair crosses only if |s_m| < half + ds and
+    |t_m| < half + dt at every pose within the motion."""
+
+    s_m: wp.float64  # s_num - den/2 = den (s - 1/2) [m^5]
+    t_m: wp.float64  # t_num - den/2 = den (t - 1/2)
+    den: wp.float64  # |d1|²|d2|² - (d1·d2)² [m^4]
+    dden: wp.float64  # bound on |den' - den|
+    half: wp.float64  # (den + dden)/2 plus the rounding of both evaluations
+    ds: wp.float64  # bound on |s_m' - s_m|
+    dt: wp.float64  # bound on |t_m' - t_m|
+
+
 @wp.func
-def edges_may_cross(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d, shift: wp.float64,
-                    turn: wp.float64) -> bool:
-    """False only if edge_vs_edge(a0', d1', b0, d2) is invalid for every segment a' moved rigidly
-    from a by at most `shift` [m] at each point and `turn` [rad] in direction (same frame; b
-    fixed): the interior test of edge_vs_edge, widened by bounds on how far its terms can move.
+def crossing_bounds(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d, shift: wp.float64,
+                    turn: wp.float64) -> CrossingBounds:
+    """CrossingBounds of segments a = a0 + s d1 and b = b0 + t d2 (same frame; b fixed) for
+    every segment a' moved rigidly from a by at most `shift` [m] at each point and `turn` [rad] in
+    direction: edge_vs_edge's interior test, widened by bounds on how far its terms can move.
     From the midpoints (r = a_mid - b_mid), edge_vs_edge's numerators are s_num = den/2 + s_m and
     t_num = den/2 + t_m with s_m = d1ᵀ M r, M = d2 d2ᵀ - |d2|² I, t_m = |d1|² (d2·r) - (d1·d2)(d1·r)
     and den = |d1|²|d2|² - (d1·d2)²; the pair crosses only if |s_m| < den/2 and |t_m| < den/2.
@@ -320,7 +338,29 @@ def edges_may_cross(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d, shif
     half = HALF * (den + dden) + rounding
     ds = l2 * root * g + e * l2 * wp.length(wp.cross(d2, r)) + ee * e * g
     dt = l1 * root * g + e * (lr + g) * (l1 * l2 + wp.abs(bb))
-    return wp.abs(s_m) < half + ds and wp.abs(t_m) < half + dt
+    out = CrossingBounds()
+    out.s_m = s_m
+    out.t_m = t_m
+    out.den = den
+    out.dden = dden
+    out.half = half
+    out.ds = ds
+    out.dt = dt
+    return out
+
+
+@wp.func
+def may_cross(c: CrossingBounds) -> bool:
+    """The widened interior test of crossing_bounds."""
+    return wp.abs(c.s_m) < c.half + c.ds and wp.abs(c.t_m) < c.half + c.dt
+
+
+@wp.func
+def edges_may_cross(a0: wp.vec3d, d1: wp.vec3d, b0: wp.vec3d, d2: wp.vec3d, shift: wp.float64,
+                    turn: wp.float64) -> bool:
+    """False only if edge_vs_edge(a0', d1', b0, d2) is invalid for every segment a' moved rigidly
+    from a by at most `shift` [m] at each point and `turn` [rad] in direction (crossing_bounds)."""
+    return may_cross(crossing_bounds(a0, d1, b0, d2, shift, turn))
 
 
 @wp.func
@@ -449,6 +489,16 @@ def plane_distance(geom: ShapeGeometry, shape: int, p: wp.vec3d) -> wp.float64:
     for f in range(geom.face_count[shape]):
         out = wp.max(out, wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f])
     return out
+
+
+@wp.func
+def beyond_a_plane(geom: ShapeGeometry, shape: int, p: wp.vec3d, margin: wp.float64) -> bool:
+    """p (shape's frame) lies more than margin outside some face plane of the shape."""
+    f0 = geom.face_start[shape]
+    for f in range(geom.face_count[shape]):
+        if wp.dot(geom.face_normal[f0 + f], p) - geom.face_offset[f0 + f] > margin:
+            return True
+    return False
 
 
 @wp.func

@@ -9,23 +9,19 @@ from pathlib import Path
 import numpy as np
 import pytest
 import warp as wp
-from scipy.spatial.transform import Rotation
 
-from dpdem_warp import shapes
-from dpdem_warp.builder import ModelBuilder
 from dpdem_warp.kernels import contact as ck
 from dpdem_warp.kernels import planes_float32 as p32
 from dpdem_warp.kernels.contact_candidates import b_edge_hit, beyond_a_plane, planes_allow, posed_edge_item
 from dpdem_warp.kernels.narrow_phase import bounding_reach
 from dpdem_warp.kernels.geometry import ShapeGeometry
-from dpdem_warp.materials import Material
 from dpdem_warp.scene import SceneError, build_scene, parse_scene
 
 sys.path.insert(0, os.path.dirname(__file__))
-from dem_scenes import assert_same_motion, falling_pour, mixed_kinds  # noqa: E402
+from dem_scenes import assert_same_motion, falling_pour  # noqa: E402
+from pair_samples import MAX_EDGES, pair_arrays, pair_test_geometry, random_pairs, unit  # noqa: E402
 
 U = 2.0**-24
-MAX_EDGES = 32  # edges per shape, at most, of the shapes below
 
 
 @wp.kernel
@@ -56,11 +52,6 @@ def terms_both_ways(a0: wp.array(dtype=wp.vec3d), d1: wp.array(dtype=wp.vec3d), 
     out[i, 7] = wp.float64(t.e_s)
     out[i, 8] = wp.float64(t.e_t)
     out[i, 9] = wp.float64(t.parallel)
-
-
-def unit(rng, n):
-    v = rng.normal(size=(n, 3))
-    return v / np.linalg.norm(v, axis=1, keepdims=True)
 
 
 def perturbed32(x, radius, rng):
@@ -136,15 +127,6 @@ def tally(counts: wp.array(dtype=wp.int32), ok64: bool, ok32: bool) -> bool:
     return False
 
 
-def pair_arrays(pairs, device):
-    """random_pairs' host arrays as the test kernels' device arrays (sa, sb, xa, qa, xb, qb)."""
-    sa, sb, xa, qa, xb, qb = pairs
-    return [wp.array(sa.astype(np.int32), dtype=wp.int32, device=device),
-            wp.array(sb.astype(np.int32), dtype=wp.int32, device=device),
-            wp.array(xa, dtype=wp.vec3d, device=device), wp.array(qa, dtype=wp.quatd, device=device),
-            wp.array(xb, dtype=wp.vec3d, device=device), wp.array(qb, dtype=wp.quatd, device=device)]
-
-
 @wp.kernel
 def edge_pairs_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: wp.array(dtype=wp.int32),
                          xa: wp.array(dtype=wp.vec3d), qa: wp.array(dtype=wp.quatd), xb: wp.array(dtype=wp.vec3d),
@@ -165,41 +147,6 @@ def edge_pairs_both_ways(geom: ShapeGeometry, sa: wp.array(dtype=wp.int32), sb: 
     ok32 = p32.edge_pair_may_pass(geom, a, b, p32.pair_frame32(geom, p), ea, eb)
     if tally(counts, ok64, ok32):
         refused[0] = (i * MAX_EDGES + ea) * MAX_EDGES + eb
-
-
-def pair_test_shapes():
-    """The shapes of the pair tests: the pour's grains, a 1 m slab and a wall 10 times a grain."""
-    return mixed_kinds() + [shapes.box((1.0, 1.0, 0.2), 0.02), shapes.box((1.4, 0.2, 1.0), 0.01)]
-
-
-def random_pairs(bounds, n, offset, rng):
-    """n pairs of shapes (indices into bounds) about a point `offset` from the origin [m]: a quarter
-    with equal orientations, the second body along a face axis (exactly parallel edges); the rest at
-    random orientations; centres (0.35-1.05) × the sum of the two bounding radii apart, so from
-    deep overlap to just apart."""
-    k = len(bounds)
-    sa, sb = rng.integers(0, k, n), rng.integers(0, k, n)
-    qa = Rotation.random(n, random_state=rng).as_quat()
-    qb = Rotation.random(n, random_state=rng).as_quat()
-    direction = unit(rng, n)
-    aligned = np.arange(n) % 4 == 0
-    qb[aligned] = qa[aligned]
-    axis = np.eye(3)[rng.integers(0, 3, aligned.sum())]
-    direction[aligned] = Rotation.from_quat(qa[aligned]).apply(axis)
-    xa = offset + rng.uniform(-0.5, 0.5, (n, 3))
-    xb = xa + direction * ((bounds[sa] + bounds[sb]) * rng.uniform(0.35, 1.05, n))[:, None]
-    return sa, sb, xa, qa, xb, qb
-
-
-def pair_test_geometry(device):
-    b = ModelBuilder()
-    kinds = pair_test_shapes()
-    for s in kinds:
-        b.add_shape(s)
-    b.add_material(Material("ice", 917.0, 1e7, 0.3))
-    b.add_body(kinds[0], 0)
-    model, _ = b.finalize(device)
-    return model.geometry
 
 
 def edge_pair_counts(geom, pairs, device):
