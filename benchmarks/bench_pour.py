@@ -7,7 +7,11 @@ open box, made by tiling the pile of benchmarks/data/pile_tile.npz (benchmarks/p
 build()). `--warmup` steps (default 300) only re-form the tangential history and let the tile seams
 relax, then the steps are timed. Reported per size (medians of `--repeats`):
 - step_graph: a block of steps captured in one CUDA graph (on CPU: direct launches), list
-  rebuilds included as they fall due (device-side decision);
+  rebuilds included as they fall due (device-side decision); the median block, so with few
+  repeats it is a block with a rebuild or one without by how the blocks fall (the pair list is
+  rebuilt every rebuild_interval steps); `step_graph_mean_s` (`mean_steps_per_s`) is the mean
+  of the same blocks and `blocks_with_rebuild` counts those that held one: with repeats a
+  multiple of rebuild_interval / block the mean is the long-run step;
 - step_direct: the same steps launched one by one from Python (the baseline of this run);
 - lists_per_step: sub-contact lists made per step while timing (at pair-list rebuilds and when a
   body used up half the list margin);
@@ -72,8 +76,8 @@ def build(n: int, device: str, tile_path=TILE_PATH):
     return b.finalize(device)
 
 
-def timed(fn, repeats: int, device: str) -> float:
-    """Median wall time of fn() [s], synchronised."""
+def timed_each(fn, repeats: int, device: str) -> list[float]:
+    """Wall time of each of `repeats` synchronised calls of fn() [s]."""
     out = []
     for _ in range(repeats):
         wp.synchronize_device(device)
@@ -81,7 +85,12 @@ def timed(fn, repeats: int, device: str) -> float:
         fn()
         wp.synchronize_device(device)
         out.append(time.perf_counter() - t0)
-    return float(np.median(out))
+    return out
+
+
+def timed(fn, repeats: int, device: str) -> float:
+    """Median wall time of fn() [s], synchronised."""
+    return float(np.median(timed_each(fn, repeats, device)))
 
 
 def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **options) -> dict:
@@ -99,7 +108,16 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
     lists0 = int(c.lists_made.numpy()[0]) if hasattr(c, "lists_made") else 0
     rebuilds0 = c.n_rebuilds
     launches0 = dict(getattr(sim, "graph_launches", {}))
-    res["step_graph_s"] = timed(sim._run_block, repeats, device) / sim.block_steps
+    blocks, rebuilt = [], 0  # each timed block's wall time; the blocks that held a rebuild
+    for _ in range(repeats):
+        before = c.n_rebuilds
+        blocks += timed_each(sim._run_block, 1, device)
+        rebuilt += int(c.n_rebuilds > before)
+    res["step_graph_s"] = float(np.median(blocks)) / sim.block_steps
+    # the mean over the timed blocks, rebuilds and listings included: the long-run step where the
+    # blocks timed span whole rebuild intervals (repeats a multiple of rebuild_interval / block)
+    res["step_graph_mean_s"] = float(np.sum(blocks)) / (repeats * sim.block_steps)
+    res["blocks_with_rebuild"] = rebuilt if sim.use_graph else None  # counted on the host between captured blocks
     if launches0:  # captured launches while timing, of the lean graph and the full one (absent before 2026-12-14)
         res["graph_launches"] = {k: sim.graph_launches[k] - v for k, v in launches0.items()}
     if sim.use_graph:  # rebuilds between blocks, counted on the host (interval or skin trigger)
@@ -138,6 +156,7 @@ def bench_size(n: int, device: str, block: int, warmup: int, repeats: int, **opt
     sim.check()
     res["body_steps_per_s"] = model.n_bodies / res["step_graph_s"]
     res["steps_per_s"] = 1.0 / res["step_graph_s"]
+    res["mean_steps_per_s"] = 1.0 / res["step_graph_mean_s"]
     res["graph_speedup_vs_direct"] = res["step_direct_s"] / res["step_graph_s"]
     for k, a in pose.items():
         wp.copy(getattr(state, k), a)
@@ -186,10 +205,12 @@ def main() -> None:
         with open(args.out, "w") as f:  # rewritten after every size: a crash keeps what was measured
             json.dump(dict(info=info, results=rows), f, indent=1)
     print(f"\npour benchmark on {dev.name} ({args.device}), Warp {wp.__version__}, float64, medians of {args.repeats}")
-    print(f"{'bodies':>9} {'body-steps/s':>13} {'steps/s':>9} {'graph/direct':>12} {'rebuild':>9} {'contact':>9} "
+    print(f"{'bodies':>9} {'body-steps/s':>13} {'steps/s':>9} {'mean':>9} {'rebuilt':>7} {'graph/direct':>12} {'rebuild':>9} {'contact':>9} "
           f"{'list':>9} {'lists/step':>10} {'integrate':>9} {'touch/body':>10}  (phase times per call, ms)")
     for r in rows:
-        print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['graph_speedup_vs_direct']:>12.2f} "
+        print(f"{r['bodies']:>9d} {r['body_steps_per_s']:>13.3e} {r['steps_per_s']:>9.0f} {r['mean_steps_per_s']:>9.0f} "
+              f"{'-' if r['blocks_with_rebuild'] is None else r['blocks_with_rebuild']:>3}/{args.repeats:<3d} "
+              f"{r['graph_speedup_vs_direct']:>12.2f} "
               f"{1e3 * r['phase_rebuild_s']:>9.3f} {1e3 * r['phase_contact_s']:>9.3f} "
               f"{1e3 * r.get('phase_list_s', 0.0):>9.3f} {r.get('lists_per_step', 1.0):>10.3f} "
               f"{1e3 * r['phase_integrate_s']:>9.3f} "
