@@ -40,8 +40,8 @@ from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW,
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
 from .planes_widened import edge_pair_may_pass_within, pair_motion
-from .narrow_phase import (HINT_CHECKED, NO_HINT, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge, edges_may_cross,
-                           feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets)
+from .narrow_phase import (HINT_CHECKED, NO_HINT, OUTSIDE_BITS, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge, edges_may_cross,
+                           feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets, vertex_vs_polyhedron)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -169,11 +169,32 @@ def a_edge_near(geom: ShapeGeometry, p: PairPose, ea: int, bits_a: wp.uint64, re
 
 
 @wp.func
+def far_vertex_bits(geom: ShapeGeometry, sv: int, sp: int, R_vp: wp.quatd, t_vp: wp.vec3d, gap: wp.float64,
+                    out: wp.uint64) -> wp.uint64:
+    """`out` (outside_bits of sv against sp) with the bits of the other vertices k < OUTSIDE_BITS
+    of sv that lie farther than gap from P_sp (narrow_phase.vertex_vs_polyhedron: their distance,
+    or a plane's as its lower bound); R_vp, t_vp map sv's frame into sp's. With the pair's list
+    margin in the gap, such a vertex cannot touch while the list is kept, so the screen need not
+    test it each step: in the settled 1e4 pile 27 % of the listed vertex entries (CPU,
+    docs/model-notes.md, thirtieth session)."""
+    v0 = geom.vert_start[sv]
+    tol = feature_tolerance(geom, sp)
+    bit = wp.uint64(1)
+    for k in range(wp.min(geom.vert_count[sv], OUTSIDE_BITS)):
+        if (out & bit) == wp.uint64(0):
+            q = wp.quat_rotate(R_vp, geom.vert[v0 + k]) + t_vp
+            if vertex_vs_polyhedron(geom, sp, q, tol, gap).sep > gap:
+                out = out | bit
+        bit = bit << wp.uint64(1)
+    return out
+
+
+@wp.func
 def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, margins: wp.array(dtype=wp.float64),
               hist: History, work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=wp.int32)):
-    """One pair: its vertex candidates into the pool, its candidate edges of A into the edge-pair
-    work list (items), those of B into listing.near_b; every test is a distance test widened by the
-    pair's margin (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while
+    """One pair: its vertex candidates into the pool (far_vertex_bits: not farther than the gap from
+    the other body), its candidate edges of A into the edge-pair work list (items), those of B into
+    listing.near_b; every test is a distance test widened by the pair's margin (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while
     no point of either body moved half its own margin."""
     p = pair_pose(bodies, pairs, slot)
     sa = p.sa
@@ -181,9 +202,9 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
     gap = geom.radius[sa] + geom.radius[sb] + pair_margin(margins, p.a, p.b)
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
-    out_a = outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
+    out_a = far_vertex_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap, outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap))
     ob = outside_sets(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap)
-    out_b = ob.verts
+    out_b = far_vertex_bits(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap, ob.verts)
     nea = geom.edge_count[sa]
     reach_a = bounding_reach(geom, sa, gap)
     reach_b = bounding_reach(geom, sb, gap)

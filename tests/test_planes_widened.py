@@ -18,6 +18,7 @@ from dpdem_warp.kernels.contact_candidates import (EDGE_BITS, EdgeListing, EdgeW
                                                    posed_edge_item)
 from dpdem_warp.kernels.planes_widened import edge_pair_may_pass_within, pair_motion
 from dpdem_warp.kernels.geometry import ShapeGeometry
+from dpdem_warp.kernels.narrow_phase import feature_tolerance, vertex_vs_polyhedron
 
 sys.path.insert(0, os.path.dirname(__file__))
 from dem_scenes import falling_pour  # noqa: E402
@@ -192,3 +193,51 @@ def test_the_listing_keeps_every_pair_the_planes_pass_lets_through(device, lande
         assert missed == 0, f"step {step}: {missed} of {through} edge pairs the planes pass lets through were not kept"
         passed += through
     assert passed > 20_000 and int(c.lists_made.numpy()[0]) - lists0 >= 2, (passed, c.lists_made.numpy())
+
+
+@wp.kernel
+def vertex_listing_misses(geom: ShapeGeometry, bodies: ck.Bodies, pairs: ck.PairList, touching: ck.SlotList,
+                          hist: ck.History, counts: wp.array(dtype=wp.int32)):
+    """Per pair the cull kept and vertex feature k (both sides): counts [0] the vertex lies within
+    the gap of the other body (it touches: vertex_vs_polyhedron), [1] of those, the list holds no
+    entry for it (a miss)."""
+    i, k = wp.tid()
+    if i >= touching.n[0]:
+        return
+    slot = touching.slot[i]
+    p = ck.pair_pose(bodies, pairs, slot)
+    if k >= geom.vert_count[p.sa] + geom.vert_count[p.sb]:
+        return
+    v = ck.vertex_side(geom, p, k)
+    gap = geom.radius[v.sv] + geom.radius[v.sp]
+    h = vertex_vs_polyhedron(geom, v.sp, ck.vertex_point(geom, v), feature_tolerance(geom, v.sp), gap)
+    if h.sep >= gap:
+        return
+    wp.atomic_add(counts, 0, 1)
+    listed = bool(False)
+    for e in range(hist.v_start[slot], hist.v_start[slot] + hist.v_count[slot]):
+        if hist.feature[e] == k:
+            listed = True
+    if not listed:
+        wp.atomic_add(counts, 1, 1)
+
+
+def test_the_listing_keeps_every_vertex_that_touches(device, landed_pour):
+    """200 steps of the landed pour, list margin 3 mm: at every step, each vertex within the gap
+    of the other body of a pair the cull kept has an entry in the list in force, though the
+    listing drops the vertices farther than the gap plus the pair's margin from the other body
+    (contact_candidates.far_vertex_bits); over 30,000 touch in the run."""
+    arrays, scalars = landed_pour(device)
+    sim = falling_pour(device, list_margin=3e-3)
+    sim.restore(arrays, scalars)
+    c = sim.collision
+    touched = 0
+    for step in range(200):
+        sim.step()
+        counts = wp.zeros(2, dtype=wp.int32, device=device)
+        wp.launch(vertex_listing_misses, (c.touching.slot.shape[0], 2 * MAX_EDGES),
+                  [sim.model.geometry, sim.bodies, c.pairs, c.touching, c.hist[c.parity], counts], device=device)
+        touching, missed = (int(v) for v in counts.numpy())
+        assert missed == 0, f"step {step}: {missed} of {touching} touching vertices have no entry in the list"
+        touched += touching
+    assert touched > 30_000, touched
