@@ -40,8 +40,9 @@ from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW,
 from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
 from .planes_widened import edge_pair_may_pass_within, pair_motion
-from .narrow_phase import (HINT_CHECKED, NO_HINT, OUTSIDE_BITS, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge, edges_may_cross,
-                           feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets, vertex_vs_polyhedron)
+from .narrow_phase import (HINT_CHECKED, NO_HINT, OUTSIDE_BITS, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge,
+                           edges_may_cross, feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets,
+                           vertex_vs_polyhedron)
 
 wp.set_module_options({"enable_backward": False})
 
@@ -194,15 +195,17 @@ def list_pair(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, slot: int, m
               hist: History, work: EdgeWork, listing: EdgeListing, errors: wp.array(dtype=wp.int32)):
     """One pair: its vertex candidates into the pool (far_vertex_bits: not farther than the gap from
     the other body), its candidate edges of A into the edge-pair work list (items), those of B into
-    listing.near_b; every test is a distance test widened by the pair's margin (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while
-    no point of either body moved half its own margin."""
+    listing.near_b; every test is a distance test widened by the pair's margin
+    (broad_phase.pair_margin of the per-body `margins` [m]), so the lists hold while no point of
+    either body moved half its own margin."""
     p = pair_pose(bodies, pairs, slot)
     sa = p.sa
     sb = p.sb
     gap = geom.radius[sa] + geom.radius[sb] + pair_margin(margins, p.a, p.b)
     nva = geom.vert_count[sa]
     nvb = geom.vert_count[sb]
-    out_a = far_vertex_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap, outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap))
+    out_a = outside_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap)
+    out_a = far_vertex_bits(geom, sa, sb, p.fr.R_ab, p.fr.t_ab, gap, out_a)
     ob = outside_sets(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap)
     out_b = far_vertex_bits(geom, sb, sa, p.fr.R_ba, p.fr.t_ba, gap, ob.verts)
     nea = geom.edge_count[sa]
@@ -322,21 +325,18 @@ def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
 
 
 @wp.func
-def may_cross_bits(geom: ShapeGeometry, motion: Motion, it: EdgeItem, near_b: wp.uint64, m: EdgeMotion) -> wp.uint64:
+def may_cross_bits(geom: ShapeGeometry, motion: Motion, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
     """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge and pass the
-    plane tests while the list is kept, walking only the set bits: edges_may_cross with A's edge
-    moved as m allows, and planes_widened.edge_pair_may_pass_within with A moved as each body's
-    half list margin allows (pair_motion). The second drops the pairs the planes pass would refuse
-    at every step of the list: in the settled 1e4 pile, 25 % of those the first keeps (CPU,
-    docs/model-notes.md, thirtieth session)."""
+    plane tests while the list is kept (planes_widened.edge_pair_may_pass_within: its interior test
+    is edges_may_cross with A's edge moved as a_edge_motion allows, and its plane tests take each
+    body's half list margin), walking only the set bits. The plane tests drop the pairs the
+    planes pass would refuse at every step of the list (docs/model-notes.md, thirtieth session)."""
     out = wp.uint64(0)
-    pm = pair_motion(geom, it.p.sa, it.p.sb, wp.length(it.p.fr.t_ab), HALF * motion.margin[it.p.a],
-                     HALF * motion.margin[it.p.b])
+    rho = wp.max(wp.length(it.a0), wp.length(it.a0 + it.d))  # as a_edge_motion's
+    pm = pair_motion(geom, it.p.sa, it.p.sb, rho, HALF * motion.margin[it.p.a], HALF * motion.margin[it.p.b])
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
-        e = geom.edge_start[it.p.sb] + c.index
-        if edges_may_cross(it.a0, it.d, geom.edge_origin[e], geom.edge_delta[e], m.shift, m.turn) and \
-                edge_pair_may_pass_within(geom, it.p, it.a0, it.d, c.index, pm):
+        if edge_pair_may_pass_within(geom, it.p, it.a0, it.d, c.index, pm):
             out = out | c.mask
         c = bit_walk_next(c)
     return out
@@ -391,7 +391,7 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
         m = a_edge_motion(motion, it)
-        bits = may_cross_bits(geom, motion, it, listing.near_b[it.slot], m)
+        bits = may_cross_bits(geom, motion, it, listing.near_b[it.slot])
         work.may_cross[i] = bits
         far = int(0)
         for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):

@@ -5,9 +5,10 @@ only the edge pairs that pass it for the list's whole life (contact_candidates.m
 so the per-step planes pass tests fewer pairs and lists the same entries (docs/model-notes.md,
 thirtieth session).
 
-A motion is given in B's frame (B fixed): each point of A's bounding sphere moves by at most
-`shift` [m] and A turns by at most `turn` [rad]. pair_motion turns each body's bound (how far its
-points within its bounding radius may move: COM offset + bound × rotation angle) into one."""
+A motion is given in B's frame (PairMotion): each point of A's edge moves by at most `shift` [m],
+A turns by at most `turn` [rad], and each body's points within its bounding radius move by at
+most its own margin (COM offset + bound × rotation angle), from which plane_motion_at bounds how
+far A's face planes move at a point of B. pair_motion makes one from the two margins."""
 import warp as wp
 
 from .contact import PairPose
@@ -24,24 +25,37 @@ STILL_PARALLEL = PARALLEL_SIN2 * (1.0 - 1.0e-3)
 class PairMotion:
     """A bound on A's motion in B's frame (module docstring)."""
 
-    shift: wp.float64  # [m] at each point within A's bounding radius of its centre
+    shift: wp.float64  # [m] at each point of A's edge (or of what `reach` covers: pair_motion)
     turn: wp.float64  # [rad]
+    margin_a: wp.float64  # [m] A's own motion at each point within its bounding radius (world)
+    margin_b: wp.float64  # [m] B's own motion at each point within its bounding radius (world)
 
 
 @wp.func
-def pair_motion(geom: ShapeGeometry, sa: int, sb: int, apart: wp.float64, margin_a: wp.float64,
+def pair_motion(geom: ShapeGeometry, sa: int, sb: int, reach: wp.float64, margin_a: wp.float64,
                 margin_b: wp.float64) -> PairMotion:
-    """A's motion in B's frame (shapes sa, sb; centres `apart` [m]) when each body's points within
-    its bounding radius move by at most its margin [m] (COM offset + bound × rotation angle <=
-    margin): A turns by at most margin_a/bound_a + margin_b/bound_b, and B's
-    frame moves a point at distance ρ from B's centre by at most max(1, ρ/bound_b) margin_b, with
-    ρ <= apart + bound_a for A's points."""
-    ba = geom.bound[sa]
+    """A's motion in B's frame (shapes sa, sb) when each body's points within its bounding radius
+    move by at most its margin [m] (COM offset + bound × rotation angle <= margin): A turns by at
+    most margin_a/bound_a + margin_b/bound_b, and B's frame moves a point at distance ρ from B's
+    centre by at most max(1, ρ/bound_b) margin_b; `shift` covers A's points up to `reach` [m] from
+    B's centre (the farther end of an edge, or |t_ab| + bound_a for all of A)."""
     bb = geom.bound[sb]
     out = PairMotion()
-    out.shift = margin_a + wp.max(F1, (apart + ba) / bb) * margin_b
-    out.turn = margin_a / ba + margin_b / bb
+    out.shift = margin_a + wp.max(F1, reach / bb) * margin_b
+    out.turn = margin_a / geom.bound[sa] + margin_b / bb
+    out.margin_a = margin_a
+    out.margin_b = margin_b
     return out
+
+
+@wp.func
+def plane_motion_at(geom: ShapeGeometry, p: PairPose, m: PairMotion, q: wp.vec3d, q_a: wp.vec3d) -> wp.float64:
+    """How far A's face planes may move at the point q of B's frame (q_a: the same point in A's
+    frame), in B's frame [m]: A's material point there moves by margin_a, plus turn times its
+    distance outside A's bounding sphere, and B's frame moves a point at q by max(1, |q|/bound_b)
+    margin_b."""
+    return (m.margin_a + m.turn * wp.max(wp.length(q_a) - geom.bound[p.sa], F0)
+            + wp.max(F1, wp.length(q) / geom.bound[p.sb]) * m.margin_b)
 
 
 @wp.func
@@ -68,9 +82,8 @@ def segments_apart(geom: ShapeGeometry, p: PairPose, a0: wp.vec3d, d: wp.vec3d, 
     R = p.fr.R_ba
     q0 = wp.quat_rotate(R, b0) + p.fr.t_ba
     q1 = wp.quat_rotate(R, b0 + d2) + p.fr.t_ba
-    ba = geom.bound[p.sa]
-    m0 = gap + m.shift + m.turn * wp.max(wp.length(q0) - ba, F0)
-    m1 = gap + m.shift + m.turn * wp.max(wp.length(q1) - ba, F0)
+    m0 = gap + plane_motion_at(geom, p, m, b0, q0)
+    m1 = gap + plane_motion_at(geom, p, m, b0 + d2, q1)
     if not wholly_beyond_a_plane(geom, p.sa, q0, q1, m0, m1):
         return False
     out = m.shift + slack
@@ -78,19 +91,20 @@ def segments_apart(geom: ShapeGeometry, p: PairPose, a0: wp.vec3d, d: wp.vec3d, 
 
 
 @wp.func
-def edge_pair_may_pass_within(geom: ShapeGeometry, p: PairPose, a0: wp.vec3d, d: wp.vec3d, eb: int, m: PairMotion) -> bool:
+def edge_pair_may_pass_within(geom: ShapeGeometry, p: PairPose, a0: wp.vec3d, d: wp.vec3d, eb: int,
+                              m: PairMotion) -> bool:
     """False only if edge_vs_edge or planes_allow refuses A's edge (from a0 by d, B's frame, at the
     pair's pose p: contact_candidates.posed_edge_item) and B's edge eb at every pose of A within m
-    (B's frame). The interior test is crossing_bounds', and edges that stay parallel
-    (den + dden below edge_vs_edge's threshold) are refused as it refuses them. The plane tests are taken at
+    (B's frame). The interior test is crossing_bounds', and edges that stay parallel (den + dden
+    below edge_vs_edge's threshold) are refused as it refuses them. The plane tests are taken at
     the closest points of this pose, s and t along the edges, widened by how far those can move:
     with den' >= den - dden > 0, |s' - s| <= (ds + |s - 1/2| dden) / (den - dden), and at most
     |s - 1/2| + 1/2 as s' lies in [0, 1] (the same for t). A's point pa = a0 + s d moves by at most
     shift (|s| + |1 - s|) + |s' - s| |d|, B's point pb by |t' - t| |d2|; pb's distance to a face
-    plane of A changes by that and by how far A's plane moves at pb: shift plus turn times pb's
-    distance outside A's bounding sphere. Where den - dden <= 0 (near-parallel edges that the
-    motion may turn out of parallel) the closest points are not bounded: the pair is refused only
-    if it is by the plane tests at every point of the two edges (segments_apart)."""
+    plane of A changes by that and by how far A's plane moves at pb (plane_motion_at). Where
+    den - dden <= 0 (near-parallel edges that the motion may turn out of parallel) the closest
+    points are not bounded: the pair is refused only if it is by the plane tests at every point
+    of the two edges (segments_apart)."""
     sa = p.sa
     sb = p.sb
     e = geom.edge_start[sb] + eb
@@ -113,7 +127,7 @@ def edge_pair_may_pass_within(geom: ShapeGeometry, p: PairPose, a0: wp.vec3d, d:
     pb = b0 + (HALF + t_off) * d2
     pb_a = wp.quat_rotate(p.fr.R_ba, pb) + p.fr.t_ba
     move_a = m.shift * (wp.abs(s) + wp.abs(F1 - s)) + s_move * wp.length(d) + size
-    move_b = t_move * wp.length(d2) + m.shift + m.turn * wp.max(wp.length(pb_a) - geom.bound[sa], F0) + size
+    move_b = t_move * wp.length(d2) + plane_motion_at(geom, p, m, pb, pb_a) + size
     if beyond_a_plane(geom, sa, pb_a, gap + move_b):
         return not beyond_a_plane(geom, sb, pa, move_a)
     return True

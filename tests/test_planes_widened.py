@@ -1,10 +1,11 @@
 """The planes pass's tests widened for a bounded motion (kernels/planes_widened.py, which the
 listing uses to keep crossing pairs): an edge pair the exact planes pass lets through
-(edge_vs_edge and planes_allow) after a rigid motion of A within the margin its test was given
-was let through by the widened test at the pose before the motion. Random pairs of
+(edge_vs_edge and planes_allow) after rigid motions of the two bodies within the margins its test
+was given was let through by the widened test at the poses before the motions. Random pairs of
 five shapes from deep overlap to just apart (a quarter with exactly parallel edges), A moved by
-margins from 1e-7 to 1e-1 of its bounding radius; the margin is exactly what the motion used, so
-the test allows no slack beyond the widened tests' own."""
+margins from 1e-7 to 1e-1 of its bounding radius and, in half the pairs, B too; the margins are
+exactly what the motions used, so the test allows no slack beyond the widened tests' own. Then a
+run: the listing that uses the widened tests keeps every edge pair and vertex that touches."""
 import os
 import sys
 
@@ -30,7 +31,7 @@ F64 = wp.float64
 
 @wp.struct
 class MovedPairs:
-    """Pairs before and after A's motion (B fixed), and the margin of each motion [m]."""
+    """Pairs before and after both bodies' motions, and the margin of each motion [m]."""
 
     sa: wp.array(dtype=wp.int32)
     sb: wp.array(dtype=wp.int32)
@@ -40,7 +41,10 @@ class MovedPairs:
     qa_moved: wp.array(dtype=wp.quatd)
     xb: wp.array(dtype=wp.vec3d)
     qb: wp.array(dtype=wp.quatd)
+    xb_moved: wp.array(dtype=wp.vec3d)
+    qb_moved: wp.array(dtype=wp.quatd)
     margin: wp.array(dtype=wp.float64)
+    margin_b: wp.array(dtype=wp.float64)
 
 
 @wp.func
@@ -70,9 +74,9 @@ def edge_pairs_ahead(geom: ShapeGeometry, mp: MovedPairs, counts: wp.array(dtype
     if ea >= geom.edge_count[a] or eb >= geom.edge_count[b]:
         return
     p = ck.pose_of(a, b, mp.xa[i], mp.qa[i], mp.xb[i], mp.qb[i])
-    after = exact_edge_pass(geom, ck.pose_of(a, b, mp.xa_moved[i], mp.qa_moved[i], mp.xb[i], mp.qb[i]), ea, eb)
+    after = exact_edge_pass(geom, ck.pose_of(a, b, mp.xa_moved[i], mp.qa_moved[i], mp.xb_moved[i], mp.qb_moved[i]), ea, eb)
     before = exact_edge_pass(geom, p, ea, eb)
-    m = pair_motion(geom, a, b, wp.length(p.fr.t_ab), mp.margin[i], F64(0.0))
+    m = pair_motion(geom, a, b, wp.length(p.fr.t_ab) + geom.bound[a], mp.margin[i], mp.margin_b[i])  # all of A
     it = posed_edge_item(geom, p, 0, ea)
     ahead = edge_pair_may_pass_within(geom, p, it.a0, it.d, eb, m)
     count(counts, 0, after[1] != 0)
@@ -87,20 +91,30 @@ def edge_pairs_ahead(geom: ShapeGeometry, mp: MovedPairs, counts: wp.array(dtype
     count(counts, 6, refused_by_planes and ahead)
 
 
+def rigid_moves(rng, x, q, bound, margin):
+    """Each body moved by a translation and a rotation about its centre of margin |translation| +
+    bound × angle (a fifth only rotated): (x', q')."""
+    n = len(x)
+    turned = rng.uniform(0.0, 1.0, n) * margin  # of the margin, the rotation's share
+    turned[np.arange(n) % 5 == 2] = margin[np.arange(n) % 5 == 2]
+    x_moved = x + unit(rng, n) * (margin - turned)[:, None]
+    q_moved = (Rotation.from_rotvec(unit(rng, n) * (turned / bound)[:, None]) * Rotation.from_quat(q)).as_quat()
+    return x_moved, q_moved
+
+
 def moved_pairs(geom, n, offset, seed):
-    """random_pairs with A moved (host arrays, MovedPairs' fields): a translation and a rotation
-    about its centre, of margin |translation| + bound_A × angle spread over 1e-7 to 1e-1 of bound_A
-    (a fifth only rotated)."""
+    """random_pairs with A moved (host arrays, MovedPairs' fields; rigid_moves) by margins spread
+    over 1e-7 to 1e-1 of bound_A, and in half the pairs B moved too, by margins spread the same
+    over bound_B (B's frame then moves under A)."""
     rng = np.random.default_rng(seed)
     bounds = geom.bound.numpy()
     sa, sb, xa, qa, xb, qb = random_pairs(bounds, n, offset, rng)
     margin = bounds[sa] * 10.0 ** rng.uniform(-7.0, -1.0, n)
-    turned = rng.uniform(0.0, 1.0, n) * margin  # of the margin, the rotation's share
-    turned[np.arange(n) % 5 == 2] = margin[np.arange(n) % 5 == 2]
-    xa_moved = xa + unit(rng, n) * (margin - turned)[:, None]
-    qa_moved = (Rotation.from_rotvec(unit(rng, n) * (turned / bounds[sa])[:, None]) * Rotation.from_quat(qa)).as_quat()
+    margin_b = bounds[sb] * 10.0 ** rng.uniform(-7.0, -1.0, n) * (np.arange(n) % 2 == 1)
+    xa_moved, qa_moved = rigid_moves(rng, xa, qa, bounds[sa], margin)
+    xb_moved, qb_moved = rigid_moves(rng, xb, qb, bounds[sb], margin_b)
     return dict(sa=sa.astype(np.int32), sb=sb.astype(np.int32), xa=xa, qa=qa, xa_moved=xa_moved, qa_moved=qa_moved,
-                xb=xb, qb=qb, margin=margin)
+                xb=xb, qb=qb, xb_moved=xb_moved, qb_moved=qb_moved, margin=margin, margin_b=margin_b)
 
 
 def launch_counts(kernel, geom, host, keep, features, device):
@@ -109,7 +123,8 @@ def launch_counts(kernel, geom, host, keep, features, device):
     mp = MovedPairs()
     for name, dtype in (("sa", wp.int32), ("sb", wp.int32), ("xa", wp.vec3d), ("qa", wp.quatd),
                         ("xa_moved", wp.vec3d), ("qa_moved", wp.quatd), ("xb", wp.vec3d), ("qb", wp.quatd),
-                        ("margin", wp.float64)):
+                        ("xb_moved", wp.vec3d), ("qb_moved", wp.quatd), ("margin", wp.float64),
+                        ("margin_b", wp.float64)):
         setattr(mp, name, wp.array(np.ascontiguousarray(host[name][keep]), dtype=dtype, device=device))
     counts = wp.zeros(7, dtype=wp.int32, device=device)
     missed = wp.full(1, -1, dtype=wp.int32, device=device)
@@ -130,7 +145,8 @@ def test_no_edge_pair_let_through_after_the_motion_is_refused_before(device, off
     geom = pair_test_geometry(device)
     host = moved_pairs(geom, N_PAIRS, np.array([offset, -0.5 * offset, 0.3 * offset]), 17)
     aligned = np.arange(N_PAIRS) % 4 == 0
-    small = host["margin"] < 1e-5 * geom.bound.numpy()[host["sa"]]
+    bounds = geom.bound.numpy()
+    small = (host["margin"] < 1e-5 * bounds[host["sa"]]) & (host["margin_b"] < 1e-5 * bounds[host["sb"]])
     newly_in_all = 0
     for name, keep in (("random orientations", ~aligned), ("aligned", aligned),
                        ("random orientations, margin < 1e-5 bound", ~aligned & small)):
