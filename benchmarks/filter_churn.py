@@ -1,8 +1,9 @@
 """How much the planes pass's answer changes from one step to the next in the settled pile: per
 step, the edge-family entries it listed (an entry is its pair slot and feature), those not listed
 the step before, how many of those touch (a nonzero spring after the force pass), and those
-dropped. What filters run one step ahead would have to catch with their margin
-(docs/model-notes.md, twenty-ninth session). A count, not a timing: CPU is the default.
+dropped: how stable the filters' answer is, which any scheme that runs them less often than every
+step has to cover with a margin (docs/model-notes.md, twenty-ninth and thirtieth sessions). A
+count, not a timing: CPU is the default.
 
     python benchmarks/filter_churn.py --bodies 1e4 --steps 100 --json churn.json
 """

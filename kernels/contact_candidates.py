@@ -37,9 +37,9 @@ from .accumulate import add_count
 from .broad_phase import Motion, pair_margin
 from .contact import (ERR_EDGE_FAMILY_BIT, ERR_EDGE_WORK_BIT, ERR_POOL_OVERFLOW, Bodies, History, PairList, PairPose,
                       SlotList, entry_pose, pair_pose, previous_edge_entry, previous_entry, vertex_point, vertex_side)
-from .geometry import F0, F1, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
+from .geometry import F0, HALF, ShapeGeometry, bit_walk, bit_walk_next, closest_on_segment, set_bits
 from .planes_float32 import edge_pair_may_pass, pair_frame32, vertex_may_touch32
-from .planes_widened import edge_pair_may_pass_within, pair_motion
+from .planes_widened import PairMotion, edge_pair_may_pass_within, pair_motion
 from .narrow_phase import (HINT_CHECKED, NO_HINT, OUTSIDE_BITS, EdgeHit, beyond_a_plane, bounding_reach, edge_vs_edge,
                            edges_may_cross, feature_tolerance, hinted_hit, hint_of, outside_bits, outside_sets,
                            vertex_vs_polyhedron)
@@ -300,43 +300,27 @@ def planes_allow(geom: ShapeGeometry, it: EdgeItem, eh: EdgeHit) -> bool:
     return True
 
 
-@wp.struct
-class EdgeMotion:
-    """How far A's edges may move in B's frame while the sub-contact list is kept: each point by
-    `shift` [m], each direction by `turn` [rad]."""
-
-    shift: wp.float64
-    turn: wp.float64
-
-
 @wp.func
-def a_edge_motion(motion: Motion, it: EdgeItem) -> EdgeMotion:
-    """EdgeMotion of the item's edge of A: each body's points move less than half its margin (COM
-    displacement + bound × rotation angle, broad_phase.check_motion), so each body turns by less
-    than half its margin over its bound, and B's frame moves a point at distance ρ from B's
-    centre by at most max(1, ρ/bound_B) of B's half margin; ρ is the farther end of the edge."""
-    out = EdgeMotion()
-    ma = motion.margin[it.p.a]
-    mb = motion.margin[it.p.b]
+def a_edge_motion(geom: ShapeGeometry, motion: Motion, it: EdgeItem) -> PairMotion:
+    """How far the item's edge of A may move in B's frame while the sub-contact list is kept
+    (planes_widened.pair_motion): each body's points move less than half its margin (COM
+    displacement + bound × rotation angle, broad_phase.check_motion), and `shift` covers the edge,
+    out to its farther end from B's centre."""
     rho = wp.max(wp.length(it.a0), wp.length(it.a0 + it.d))  # B's frame: its centre at the origin
-    out.shift = HALF * (ma + wp.max(F1, rho / motion.bound[it.p.b]) * mb)
-    out.turn = HALF * (ma / motion.bound[it.p.a] + mb / motion.bound[it.p.b])
-    return out
+    return pair_motion(geom, it.p.sa, it.p.sb, rho, HALF * motion.margin[it.p.a], HALF * motion.margin[it.p.b])
 
 
 @wp.func
-def may_cross_bits(geom: ShapeGeometry, motion: Motion, it: EdgeItem, near_b: wp.uint64) -> wp.uint64:
+def may_cross_bits(geom: ShapeGeometry, it: EdgeItem, near_b: wp.uint64, m: PairMotion) -> wp.uint64:
     """Bit eb set for the candidate edges eb < EDGE_BITS of B that may cross A's edge and pass the
-    plane tests while the list is kept (planes_widened.edge_pair_may_pass_within: its interior test
-    is edges_may_cross with A's edge moved as a_edge_motion allows, and its plane tests take each
-    body's half list margin), walking only the set bits. The plane tests drop the pairs the
-    planes pass would refuse at every step of the list (docs/model-notes.md, thirtieth session)."""
+    plane tests while the list is kept, A moved as m allows (planes_widened.edge_pair_may_pass_within:
+    edges_may_cross, then the plane tests widened), walking only the set bits. The plane tests drop
+    the pairs the planes pass would refuse at every step of the list (docs/model-notes.md,
+    thirtieth session)."""
     out = wp.uint64(0)
-    rho = wp.max(wp.length(it.a0), wp.length(it.a0 + it.d))  # as a_edge_motion's
-    pm = pair_motion(geom, it.p.sa, it.p.sb, rho, HALF * motion.margin[it.p.a], HALF * motion.margin[it.p.b])
     c = bit_walk(near_b)
     while c.rest != wp.uint64(0):
-        if edge_pair_may_pass_within(geom, it.p, it.a0, it.d, c.index, pm):
+        if edge_pair_may_pass_within(geom, it.p, it.a0, it.d, c.index, m):
             out = out | c.mask
         c = bit_walk_next(c)
     return out
@@ -351,7 +335,7 @@ def far_in_reach(geom: ShapeGeometry, it: EdgeItem, eb: int, widening: wp.float6
 
 
 @wp.func
-def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: EdgeMotion) -> bool:
+def far_may_cross(geom: ShapeGeometry, it: EdgeItem, eb: int, m: PairMotion) -> bool:
     """Edge eb >= EDGE_BITS of B may come within A's bounding reach and cross A's edge, with A
     moved as m allows."""
     e = geom.edge_start[it.p.sb] + eb
@@ -390,8 +374,8 @@ def list_may_cross(geom: ShapeGeometry, bodies: Bodies, pairs: PairList, work: E
     i = wp.tid()
     while i < wp.min(work.n[0], work.slot.shape[0]):
         it = edge_item(geom, bodies, pairs, work, i)
-        m = a_edge_motion(motion, it)
-        bits = may_cross_bits(geom, motion, it, listing.near_b[it.slot])
+        m = a_edge_motion(geom, motion, it)
+        bits = may_cross_bits(geom, it, listing.near_b[it.slot], m)
         work.may_cross[i] = bits
         far = int(0)
         for eb in range(EDGE_BITS, geom.edge_count[it.p.sb]):

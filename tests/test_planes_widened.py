@@ -74,7 +74,8 @@ def edge_pairs_ahead(geom: ShapeGeometry, mp: MovedPairs, counts: wp.array(dtype
     if ea >= geom.edge_count[a] or eb >= geom.edge_count[b]:
         return
     p = ck.pose_of(a, b, mp.xa[i], mp.qa[i], mp.xb[i], mp.qb[i])
-    after = exact_edge_pass(geom, ck.pose_of(a, b, mp.xa_moved[i], mp.qa_moved[i], mp.xb_moved[i], mp.qb_moved[i]), ea, eb)
+    moved = ck.pose_of(a, b, mp.xa_moved[i], mp.qa_moved[i], mp.xb_moved[i], mp.qb_moved[i])
+    after = exact_edge_pass(geom, moved, ea, eb)
     before = exact_edge_pass(geom, p, ea, eb)
     m = pair_motion(geom, a, b, wp.length(p.fr.t_ab) + geom.bound[a], mp.margin[i], mp.margin_b[i])  # all of A
     it = posed_edge_item(geom, p, 0, ea)
@@ -135,11 +136,11 @@ def launch_counts(kernel, geom, host, keep, features, device):
 @pytest.mark.parametrize("offset", [0.0, 1.0e5])
 def test_no_edge_pair_let_through_after_the_motion_is_refused_before(device, offset):
     """20,000 pairs, about the origin and 100 km from it: none of the edge pairs the exact pass lets
-    through after A's motion is refused by the widened test before it. Not vacuous: at random
+    through after the motions is refused by the widened test before them. Not vacuous: at random
     orientations over 500 pass only after the motion (over 3,000 in all); of the pairs the plane
     tests refuse at both poses (interior at both) the widened test still refuses most, so their
-    widening is not "let everything through"; and where the margin is below 1e-5 of A's bounding
-    radius (where the widened test is nearly exact) it lets through at most 1 % more than the
+    widening is not "let everything through"; and where both margins are below 1e-5 of their
+    bodies' bounding radii (where the widened test is nearly exact) it lets through at most 1 % more than the
     exact pass at random orientations. The aligned pairs' parallel edges, which a turn of 1e-5 rad
     or more may take out of parallel, are kept wherever it may."""
     geom = pair_test_geometry(device)
